@@ -1,0 +1,51 @@
+"""Shared CLI plumbing: clean errors, run-directory checks, number parsing."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+console = Console(stderr=True)
+
+
+class CliError(Exception):
+    """An error the user can fix; printed without a traceback, exit code 2."""
+
+
+def fail(message: str) -> "typer.Exit":
+    console.print(f"[bold red]error:[/] {message}")
+    return typer.Exit(code=2)
+
+
+def parse_count(value: str, name: str, minimum: int = 1) -> int:
+    """Accept '2e6', '2000000' or '2_000_000' for integer counts."""
+    try:
+        number = float(str(value).replace("_", ""))
+    except ValueError:
+        raise CliError(f"{name} must be a number like 2e6, got {value!r}") from None
+    if not number.is_integer() or number < minimum:
+        raise CliError(f"{name} must be a whole number >= {minimum}, got {value}")
+    return int(number)
+
+
+def prepare_out_dir(out: Path, overwrite: bool) -> Path:
+    """Refuse to write into an existing non-empty directory unless asked to replace it."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not overwrite:
+            raise CliError(f"{out} already exists; pass --overwrite to replace it or pick another --out")
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CliError(f"cannot create output directory {out}: {e.strerror}") from None
+    if not os.access(out, os.W_OK):
+        raise CliError(f"output directory {out} is not writable")
+    return out

@@ -1,0 +1,86 @@
+"""`qd pretrain`: train one recurrent QMIX team against the heuristic enemy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from qd_cli.common import CliError, console, parse_count, prepare_out_dir
+
+
+def pretrain(
+    scenario: str = typer.Option("2s3z", help="SMAX scenario."),
+    total_steps: str = typer.Option("1e7", help="Env steps to train for (e.g. 2e6)."),
+    num_envs: int = typer.Option(16, help="Parallel training envs."),
+    hidden_size: int = typer.Option(256, help="GRU hidden size of the agent network."),
+    gradient_steps: int = typer.Option(8, help="Gradient steps per update (JaxMARL epochs)."),
+    learning_rate: float = typer.Option(5e-5, help="RAdam learning rate."),
+    buffer_size: int = typer.Option(5000, help="Replay capacity in 128-step segments."),
+    target_update: str = typer.Option("soft", help="'soft' (tau 0.1 per update) or 'hard'."),
+    seed: int = typer.Option(0, help="PRNG seed: same seed and options, same policy."),
+    test_every: float = typer.Option(0.05, help="Share of training between tests."),
+    test_envs: int = typer.Option(512, help="Envs per test (one episode each)."),
+    out: Path = typer.Option(Path("runs/pretrain"), help="Run directory to write."),
+    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+) -> None:
+    """Train a QMIX team and write policy.safetensors, config.json, learning_curve.csv/.png.
+
+    Example: qd pretrain --total-steps 2e5 --hidden-size 64 --out runs/try
+    """
+    from qmix_rl.config import NetworkConfig, PretrainConfig
+    from qmix_rl.env import UnknownScenarioError
+    from qmix_rl.pretrain import POLICY_FILE, TrainingDiverged, run_pretraining
+
+    try:
+        steps = parse_count(total_steps, "--total-steps")
+        cfg = PretrainConfig(
+            scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
+            test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
+            learning_rate=learning_rate, buffer_size=buffer_size, target_update=target_update,
+            network=NetworkConfig(hidden_size=hidden_size),
+        )
+        cfg.validate()
+    except UnknownScenarioError as e:
+        raise CliError(str(e)) from None
+    except ValueError as e:
+        raise CliError(f"bad option: {e}") from None
+    out = prepare_out_dir(out, overwrite)
+    console.print(
+        f"pretraining on [bold]{scenario}[/]: {cfg.num_updates * cfg.steps_per_update:,} env steps, "
+        f"{num_envs} envs, hidden {hidden_size}; writing to {out}"
+    )
+    columns = (
+        TextColumn("[progress.description]{task.description}"), BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+        TextColumn("{task.fields[rate]:,.0f} steps/s"), TextColumn("win {task.fields[win]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task("pretrain", total=cfg.num_updates * cfg.steps_per_update,
+                            rate=0.0, win="-")
+
+        def on_progress(p):
+            win = f"{100 * p.last_win_rate:.1f}%" if p.last_win_rate is not None else "-"
+            bar.update(task, completed=p.env_steps, rate=p.steps_per_second, win=win)
+            if not console.is_terminal:  # a log file gets plain lines instead of a bar
+                console.print(
+                    f"{p.env_steps:,}/{p.total_steps:,} env steps, {p.steps_per_second:,.0f} "
+                    f"steps/s, loss {p.loss:.4g}, last test win rate {win}"
+                )
+
+        try:
+            summary = run_pretraining(cfg, out, on_progress)
+        except TrainingDiverged as e:
+            raise CliError(str(e)) from None
+        except KeyboardInterrupt:
+            bar.stop()
+            console.print(f"[yellow]interrupted[/]: the last good policy is {out / POLICY_FILE}")
+            raise typer.Exit(code=130) from None
+    final = summary["final"]
+    console.print(
+        f"done in {summary['wall_time']:.0f} s: test return {final['test_return']:.3f}, "
+        f"win rate {100 * final['test_win_rate']:.1f}% (mean of last 3 tests "
+        f"{100 * summary['mean_last3_win_rate']:.1f}%). Policy: {summary['policy']}"
+    )

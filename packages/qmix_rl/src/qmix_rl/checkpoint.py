@@ -1,0 +1,200 @@
+"""Policy checkpoints: one safetensors file, tensors plus JSON metadata. No pickle anywhere.
+
+Metadata: format name and version, package version, scenario, TeamSpec sizes, NetworkConfig
+and the full training config. Loading rebuilds the expected parameter tree from the
+metadata and checks every tensor's name, shape and dtype against it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import numpy as np
+from flax.traverse_util import flatten_dict, unflatten_dict
+from safetensors import SafetensorError
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from qmix_rl import __version__
+from qmix_rl.config import NetworkConfig
+from qmix_rl.env import TeamEnv, TeamSpec
+from qmix_rl.networks import TeamNetworks, TeamParams
+
+FORMAT = "qmix_rl.policy"
+FORMAT_VERSION = 1
+BUILTIN_PREFIX = "builtin:"
+BUILTIN_DIR = Path(__file__).parent / "policies"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, damaged, or does not fit what it is used for."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file in the same folder and rename: never half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        # mkstemp creates 0600; give the file the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def flatten_tree(tree: Any, prefix: str) -> dict[str, np.ndarray]:
+    flat = flatten_dict(jax.device_get(tree), sep="/")
+    return {f"{prefix}/{k}": np.asarray(v) for k, v in flat.items()}
+
+
+def params_to_tensors(params: TeamParams) -> dict[str, np.ndarray]:
+    return {**flatten_tree(params.agent, "agent"), **flatten_tree(params.mixer, "mixer")}
+
+
+def tensors_to_params(tensors: dict[str, np.ndarray]) -> TeamParams:
+    parts: dict[str, dict] = {"agent": {}, "mixer": {}}
+    for name, value in tensors.items():
+        head, rest = name.split("/", 1)
+        parts[head][rest] = value
+    return TeamParams(
+        agent=unflatten_dict(parts["agent"], sep="/"),
+        mixer=unflatten_dict(parts["mixer"], sep="/"),
+    )
+
+
+def save_policy(
+    path: Path,
+    params: TeamParams,
+    spec: TeamSpec,
+    network: NetworkConfig,
+    config: Optional[dict[str, Any]] = None,
+    extra: Optional[dict[str, Any]] = None,
+) -> Path:
+    """Write a policy checkpoint atomically; returns the path."""
+    metadata = {
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "package_version": __version__,
+        "scenario": spec.scenario,
+        "spec": json.dumps(spec.to_dict()),
+        "network": json.dumps(network.__dict__),
+        "config": json.dumps(config or {}),
+        "extra": json.dumps(extra or {}),
+    }
+    atomic_write_bytes(Path(path), st_save(params_to_tensors(params), metadata=metadata))
+    return Path(path)
+
+
+class PolicyCheckpoint:
+    """What a checkpoint file holds, checked."""
+
+    def __init__(self, params, spec, network, config, extra, package_version, path):
+        self.params: TeamParams = params
+        self.spec: TeamSpec = spec
+        self.network: NetworkConfig = network
+        self.config: dict = config
+        self.extra: dict = extra
+        self.package_version: str = package_version
+        self.path: Path = path
+
+
+def resolve_policy_path(ref: str | Path) -> Path:
+    """A checkpoint path, or `builtin:<scenario>` for a policy shipped with qmix_rl."""
+    ref = str(ref)
+    if ref.startswith(BUILTIN_PREFIX):
+        name = ref[len(BUILTIN_PREFIX):]
+        path = BUILTIN_DIR / f"{name}.safetensors"
+        if not path.exists():
+            have = sorted(p.stem for p in BUILTIN_DIR.glob("*.safetensors"))
+            raise CheckpointError(
+                f"no bundled policy {ref!r}; bundled policies: "
+                f"{', '.join(BUILTIN_PREFIX + h for h in have) or 'none'}"
+            )
+        return path
+    return Path(ref)
+
+
+def load_policy_checkpoint(
+    ref: str | Path,
+    scenario: Optional[str] = None,
+    network: Optional[NetworkConfig] = None,
+) -> PolicyCheckpoint:
+    """Load and check a checkpoint. `scenario`/`network`, when given, must match it."""
+    path = resolve_policy_path(ref)
+    if not path.is_file():
+        raise CheckpointError(f"policy checkpoint {str(path)!r} does not exist")
+    try:
+        raw = path.read_bytes()
+        tensors = st_load(raw)
+        from safetensors import safe_open  # metadata is only exposed through safe_open
+
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(
+            f"{str(path)!r} is not a readable policy checkpoint (damaged or another kind of "
+            f"file): {e}. Re-create it with `qd pretrain` or pass another checkpoint."
+        ) from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{str(path)!r} is not a qmix_rl policy checkpoint (format {meta.get('format')!r})"
+        )
+    if int(meta.get("format_version", -1)) != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{str(path)!r} has checkpoint format version {meta.get('format_version')}; "
+            f"this qmix_rl reads version {FORMAT_VERSION}"
+        )
+    try:
+        spec = TeamSpec(**json.loads(meta["spec"]))
+        net = NetworkConfig(**json.loads(meta["network"]))
+        config = json.loads(meta.get("config", "{}"))
+        extra = json.loads(meta.get("extra", "{}"))
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{str(path)!r} has damaged metadata: {e}") from None
+    if scenario is not None and spec.scenario != scenario:
+        raise CheckpointError(
+            f"{str(path)!r} was trained on scenario {spec.scenario!r}, not {scenario!r}; "
+            f"use a checkpoint of {scenario!r} or run on --scenario {spec.scenario}"
+        )
+    if network is not None and net != network:
+        raise CheckpointError(
+            f"{str(path)!r} has network sizes {net.__dict__}, which differ from the "
+            f"requested {network.__dict__}"
+        )
+    team_env = TeamEnv(spec.scenario)
+    if team_env.spec != spec:
+        raise CheckpointError(
+            f"{str(path)!r} expects env sizes {spec.to_dict()} but this SMAX build gives "
+            f"{team_env.spec.to_dict()}"
+        )
+    expected = params_to_tensors(TeamNetworks(spec, net).init(jax.random.PRNGKey(0)))
+    expected_shapes = {k: (v.shape, v.dtype) for k, v in expected.items()}
+    got_shapes = {k: (v.shape, v.dtype) for k, v in tensors.items()}
+    if expected_shapes != got_shapes:
+        missing = sorted(set(expected_shapes) - set(got_shapes))
+        wrong = sorted(k for k in got_shapes if expected_shapes.get(k) != got_shapes[k])
+        raise CheckpointError(
+            f"{str(path)!r} does not hold the parameters its metadata describes "
+            f"(missing: {missing[:5]}, unexpected or mis-shaped: {wrong[:5]})"
+        )
+    return PolicyCheckpoint(
+        tensors_to_params(tensors), spec, net, config, extra, meta.get("package_version"), path
+    )

@@ -1,0 +1,140 @@
+"""SMAX construction and the team view of it: stacked, padded observations with agent ids,
+the world state for the mixer and availability masks, as plain arrays instead of dicts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import contextlib
+import io
+
+import jax
+import jax.numpy as jnp
+
+# jaxmarl prints a note about optional environments on import; keep the CLI's output clean.
+with contextlib.redirect_stdout(io.StringIO()):
+    from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
+
+SCENARIOS: tuple[str, ...] = (
+    "2s3z",
+    "3s5z",
+    "5m_vs_6m",
+    "10m_vs_11m",
+    "27m_vs_30m",
+    "3s5z_vs_3s6z",
+    "3s_vs_5z",
+    "6h_vs_8z",
+    "smacv2_5_units",
+    "smacv2_10_units",
+    "smacv2_20_units",
+)
+
+# The thesis' environment settings (SPEC "Environment"): enemy actions visible, walls kill,
+# the heuristic enemy attacks the closest unit.
+ENV_KWARGS: dict[str, Any] = dict(
+    see_enemy_actions=True, walls_cause_death=True, attack_mode="closest"
+)
+
+
+class UnknownScenarioError(ValueError):
+    """Raised for a scenario name that SMAX does not know."""
+
+
+def check_scenario(name: str) -> str:
+    if name not in SCENARIOS:
+        raise UnknownScenarioError(
+            f"unknown scenario {name!r}; valid scenarios are: {', '.join(SCENARIOS)}"
+        )
+    return name
+
+
+def make_smax(scenario: str) -> HeuristicEnemySMAX:
+    """The SPEC's SMAX: the heuristic enemy on `scenario`, 32x32 map, at most 100 steps."""
+    check_scenario(scenario)
+    return HeuristicEnemySMAX(scenario=map_name_to_scenario(scenario), **ENV_KWARGS)
+
+
+@dataclass(frozen=True)
+class TeamSpec:
+    """Sizes a policy is built for; a checkpoint records them so loading can check them."""
+
+    scenario: str
+    num_agents: int
+    obs_size: int  # per agent, after padding and the one-hot agent id
+    num_actions: int
+    state_size: int
+    num_enemies: int
+    max_steps: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class TeamEnv:
+    """One SMAX env seen as a team: every observation is an array over allies.
+
+    Observations are padded to a common length and get a one-hot agent id appended, as
+    JaxMARL's CTRolloutManager does, so that one shared network can tell allies apart.
+    All methods are pure and vmappable over a batch of envs.
+    """
+
+    def __init__(self, scenario: str):
+        self.scenario = check_scenario(scenario)
+        self.env = make_smax(scenario)
+        self.agents = list(self.env.agents)
+        self.num_agents = len(self.agents)
+        self.raw_obs_size = max(self.env.observation_space(a).shape[0] for a in self.agents)
+        self.num_actions = max(self.env.action_space(a).n for a in self.agents)
+        _, state = self.env.reset(jax.random.PRNGKey(0))
+        self.state_size = int(self.env.get_world_state(state).shape[-1])
+        self.spec = TeamSpec(
+            scenario=scenario,
+            num_agents=self.num_agents,
+            obs_size=self.raw_obs_size + self.num_agents,
+            num_actions=self.num_actions,
+            state_size=self.state_size,
+            num_enemies=int(self.env.num_enemies),
+            max_steps=int(self.env.max_steps),
+        )
+
+    # --- conversions between JaxMARL's dicts and team arrays -------------------------
+    def team_obs(self, obs: dict[str, jax.Array]) -> jax.Array:
+        """(num_agents, obs_size): padded raw observation + one-hot agent id."""
+        rows = [
+            jnp.pad(obs[a], (0, self.raw_obs_size - obs[a].shape[-1])) for a in self.agents
+        ]
+        return jnp.concatenate([jnp.stack(rows), jnp.eye(self.num_agents)], axis=-1)
+
+    def avail_actions(self, state) -> jax.Array:
+        """(num_agents, num_actions) bool; padded actions are never available."""
+        avail = self.env.get_avail_actions(state)
+        rows = [jnp.pad(avail[a], (0, self.num_actions - avail[a].shape[-1])) for a in self.agents]
+        return jnp.stack(rows).astype(bool)
+
+    def actions_dict(self, actions: jax.Array) -> dict[str, jax.Array]:
+        return {a: actions[i] for i, a in enumerate(self.agents)}
+
+    # --- pure env functions on arrays -------------------------------------------------
+    def reset(self, key: jax.Array):
+        obs, state = self.env.reset(key)
+        return self.team_obs(obs), obs["world_state"], self.avail_actions(state), state
+
+    def step(self, key: jax.Array, state, actions: jax.Array, auto_reset: bool):
+        """One env step. `auto_reset=False` keeps the terminal state, which scoring needs
+        to count survivors and wins of the first episode only."""
+        act = self.actions_dict(actions)
+        if auto_reset:
+            obs, state, rewards, dones, _ = self.env.step(key, state, act)
+        else:
+            obs, state, rewards, dones, _ = self.env.step_env(key, state, act)
+        # Allies share one team reward in SMAX; the mean is that value.
+        reward = jnp.mean(jnp.stack([rewards[a] for a in self.agents]))
+        return (
+            self.team_obs(obs),
+            obs["world_state"],
+            self.avail_actions(state),
+            state,
+            reward,
+            dones["__all__"],
+        )

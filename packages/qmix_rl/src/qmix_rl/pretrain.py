@@ -1,0 +1,163 @@
+"""The pretraining run: chunks of compiled updates, tests, and the files a run leaves.
+
+Files in the run directory (all written atomically):
+  policy.safetensors   the last good policy (see checkpoint.py), rewritten after every chunk
+  config.json          the resolved PretrainConfig
+  learning_curve.csv   env_steps, test_return, test_win_rate, loss, wall_time
+  learning_curve.png   test return and win rate against env steps
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from qmix_rl.checkpoint import atomic_write_bytes, atomic_write_text, save_policy
+from qmix_rl.config import PretrainConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.networks import TeamNetworks
+from qmix_rl.train import make_pretrainer
+
+POLICY_FILE = "policy.safetensors"
+CURVE_COLUMNS = ("env_steps", "test_return", "test_win_rate", "loss", "wall_time")
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass
+class Progress:
+    env_steps: int
+    total_steps: int
+    steps_per_second: float
+    last_win_rate: Optional[float]
+    last_return: Optional[float]
+    loss: Optional[float]
+
+
+def write_learning_curve(out: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CURVE_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(out / "learning_curve.csv", buf.getvalue())
+
+
+def plot_learning_curve(out: Path, rows: list[dict], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["env_steps"] for r in rows]
+    fig, ax1 = plt.subplots(figsize=(7, 4))
+    ax1.plot(steps, [r["test_return"] for r in rows], color="tab:blue", marker="o", ms=3)
+    ax1.set_xlabel("env steps")
+    ax1.set_ylabel("test return (max 2.0)", color="tab:blue")
+    ax2 = ax1.twinx()
+    ax2.plot(steps, [100 * r["test_win_rate"] for r in rows], color="tab:red", marker="s", ms=3)
+    ax2.set_ylabel("test win rate (%)", color="tab:red")
+    ax2.set_ylim(0, 100)
+    ax1.set_title(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(out / "learning_curve.png", buf.getvalue())
+
+
+def run_pretraining(
+    cfg: PretrainConfig,
+    out: Path,
+    on_progress: Callable[[Progress], None] = lambda p: None,
+    progress_chunks_per_test: int = 5,
+) -> dict:
+    """Train, test every `cfg.test_every` of training on `cfg.test_envs` envs, write the
+    files above into `out` (which must exist). Returns a summary dict."""
+    cfg.validate()
+    out = Path(out)
+    team_env = TeamEnv(cfg.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.network)
+    trainer = make_pretrainer(cfg, team_env, nets)
+    atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+    key = jax.random.PRNGKey(cfg.seed)
+    k_init, k_test = jax.random.split(key)
+    state = trainer.init(k_init)
+    rows: list[dict] = []
+    start = time.perf_counter()
+    total_updates = cfg.num_updates
+    per_test = cfg.updates_per_test
+    per_chunk = max(1, per_test // max(1, progress_chunks_per_test))
+    last_test: Optional[dict] = None
+
+    def test(env_steps: int, loss: float) -> dict:
+        # Every test uses its own fixed key, independent of training, so that two policies
+        # tested at the same point face the same episodes.
+        stats = trainer.test(state.params, jax.random.fold_in(k_test, len(rows))).stats
+        row = dict(
+            env_steps=env_steps,
+            test_return=float(np.mean(stats.episode_return)),
+            test_win_rate=float(np.mean(stats.won)),
+            loss=loss,
+            wall_time=round(time.perf_counter() - start, 3),
+        )
+        rows.append(row)
+        write_learning_curve(out, rows)
+        return row
+
+    def checkpoint() -> None:
+        save_policy(
+            out / POLICY_FILE, state.params, team_env.spec, cfg.network, cfg.to_dict(),
+            extra={"env_steps": int(state.env_steps), "learning_curve": rows[-1:]},
+        )
+
+    last_test = test(0, float("nan"))
+    checkpoint()
+    done_updates = 0
+    loss_sum, loss_n = 0.0, 0
+    rate_t, rate_steps = time.perf_counter(), 0
+    while done_updates < total_updates:
+        next_test = min(total_updates, (done_updates // per_test + 1) * per_test)
+        n = min(per_chunk, next_test - done_updates)
+        new_state, metrics = trainer.run_updates(state, n)
+        trained = int(metrics.trained_updates)
+        chunk_loss = float(metrics.loss_sum) / trained if trained else 0.0
+        if not math.isfinite(chunk_loss):
+            raise TrainingDiverged(
+                f"the QMIX loss became {chunk_loss} after {int(new_state.env_steps)} env steps; "
+                f"the last good policy is kept in {out / POLICY_FILE}. Try a lower "
+                f"--learning-rate."
+            )
+        state = new_state
+        done_updates += n
+        loss_sum += float(metrics.loss_sum)
+        loss_n += trained
+        checkpoint()
+        env_steps = int(state.env_steps)
+        if done_updates == next_test:
+            last_test = test(env_steps, loss_sum / loss_n if loss_n else float("nan"))
+            loss_sum, loss_n = 0.0, 0
+            checkpoint()
+        now = time.perf_counter()
+        rate = (env_steps - rate_steps) / max(now - rate_t, 1e-9)
+        rate_t, rate_steps = now, env_steps
+        on_progress(Progress(env_steps, total_updates * cfg.steps_per_update, rate,
+                             last_test["test_win_rate"], last_test["test_return"], chunk_loss))
+    plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
+    wall = time.perf_counter() - start
+    return dict(
+        env_steps=int(state.env_steps), wall_time=wall, final=rows[-1],
+        mean_last3_win_rate=float(np.mean([r["test_win_rate"] for r in rows[-3:]])),
+        policy=str(out / POLICY_FILE),
+    )

@@ -1,0 +1,185 @@
+"""The one greedy rollout: every env plays exactly its first episode.
+
+Pretraining tests, QD scoring, re-evaluation, rendering and playstyle tagging all call
+`greedy_rollout`; what each needs beyond returns is switched on with `Record`, so that plain
+evaluation does not pay for storing trajectories.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from qmix_rl.env import TeamEnv
+from qmix_rl.networks import TeamNetworks, TeamParams
+
+# SMAX discrete actions: 0-3 move, 4 stop, 5+i attack enemy i.
+NUM_MOVE_ACTIONS = 4
+STOP_ACTION = 4
+FIRST_ATTACK_ACTION = 5
+
+
+@dataclass(frozen=True)
+class Record:
+    """Which per-step quantities the rollout keeps (static: changes the compiled function)."""
+
+    transitions: bool = False  # obs, state, avail, actions, rewards, dones: for replay
+    units: bool = False  # positions, health, alive, attack targets: for tags and rendering
+
+
+class EpisodeStats(NamedTuple):
+    """Per-env totals over the first episode, accumulated in the scan carry."""
+
+    episode_return: jax.Array  # (E,) unscaled
+    won: jax.Array  # (E,) bool: all enemies dead with an ally alive
+    allies_alive: jax.Array  # (E,) allies alive at the episode's end
+    length: jax.Array  # (E,) env steps played
+    move_actions: jax.Array  # (E,) movement actions of alive allies
+    attack_actions: jax.Array  # (E,) attack actions of alive allies
+    spread_sum: jax.Array  # (E,) sum over steps of the mean pairwise ally distance
+    spread_steps: jax.Array  # (E,) steps on which at least two allies were alive
+
+
+class Transitions(NamedTuple):
+    """Time-major (T, E, ...) episode data in the replay layout; `valid` marks real steps."""
+
+    obs: jax.Array
+    state: jax.Array
+    avail: jax.Array
+    actions: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    valid: jax.Array
+
+
+class UnitTrace(NamedTuple):
+    """Time-major (T, E, units, ...) unit quantities *before* each step, allies first."""
+
+    positions: jax.Array
+    health: jax.Array
+    alive: jax.Array
+    actions: jax.Array  # (T, E, allies)
+    attack_target: jax.Array  # (T, E, allies) enemy index or -1
+    active: jax.Array  # (T, E) the env's episode is still running at this step
+    unit_types: jax.Array  # (E, units)
+    unit_teams: jax.Array  # (E, units)
+
+
+class RolloutResult(NamedTuple):
+    stats: EpisodeStats
+    transitions: Optional[Transitions]
+    units: Optional[UnitTrace]
+
+
+def mean_pairwise_distance(positions: jax.Array, alive: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean distance over pairs of alive units, and whether at least one pair exists."""
+    diff = positions[:, None, :] - positions[None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff**2, axis=-1) + 1e-12)
+    n = alive.shape[0]
+    pair = alive[:, None] & alive[None, :] & ~jnp.eye(n, dtype=bool)
+    pairs = jnp.sum(pair)
+    return jnp.sum(jnp.where(pair, dist, 0.0)) / jnp.maximum(pairs, 1), pairs > 0
+
+
+def greedy_rollout(
+    team_env: TeamEnv,
+    nets: TeamNetworks,
+    params: TeamParams,
+    key: jax.Array,
+    num_envs: int,
+    record: Record = Record(),
+) -> RolloutResult:
+    """Play one episode in each of `num_envs` envs with greedy actions. Jittable;
+    `num_envs` and `record` must be static. Steps after an env's episode ended are
+    played on the frozen terminal state and count for nothing."""
+    spec = team_env.spec
+    n_allies = spec.num_agents
+    reset_keys, step_key = jax.random.split(key)
+    obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(reset_keys, num_envs))
+    hidden = nets.initial_hidden((num_envs,))
+    zeros = jnp.zeros((num_envs,))
+    stats = EpisodeStats(
+        episode_return=zeros,
+        won=jnp.zeros((num_envs,), bool),
+        allies_alive=jnp.zeros((num_envs,)),
+        length=zeros,
+        move_actions=zeros,
+        attack_actions=zeros,
+        spread_sum=zeros,
+        spread_steps=zeros,
+    )
+    active = jnp.ones((num_envs,), bool)
+    step_env = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=False))
+
+    def step(carry, step_key_t):
+        obs, world, avail, env_state, hidden, active, stats = carry
+        hidden, q = nets.act_step(params.agent, hidden, obs, avail)
+        actions = jnp.argmax(q, axis=-1)
+        units = env_state.state
+        ally_alive = units.unit_alive[:, :n_allies]
+        counted = ally_alive & active[:, None]
+        is_move = actions < NUM_MOVE_ACTIONS
+        is_attack = actions >= FIRST_ATTACK_ACTION
+        spread, has_pair = jax.vmap(mean_pairwise_distance)(
+            units.unit_positions[:, :n_allies], ally_alive
+        )
+        n_obs, n_world, n_avail, n_state, reward, done = step_env(
+            jax.random.split(step_key_t, num_envs), env_state, actions
+        )
+        ends_now = active & done
+        alive_after = jnp.sum(n_state.state.unit_alive[:, :n_allies], axis=-1)
+        enemies_after = jnp.sum(n_state.state.unit_alive[:, n_allies:], axis=-1)
+        stats = EpisodeStats(
+            episode_return=stats.episode_return + jnp.where(active, reward, 0.0),
+            won=jnp.where(ends_now, (enemies_after == 0) & (alive_after > 0), stats.won),
+            allies_alive=jnp.where(ends_now, alive_after, stats.allies_alive),
+            length=stats.length + active,
+            move_actions=stats.move_actions + jnp.sum(counted & is_move, axis=-1),
+            attack_actions=stats.attack_actions + jnp.sum(counted & is_attack, axis=-1),
+            spread_sum=stats.spread_sum + jnp.where(active & has_pair, spread, 0.0),
+            spread_steps=stats.spread_steps + (active & has_pair),
+        )
+        out = {}
+        if record.transitions:
+            out["transitions"] = Transitions(
+                obs=obs, state=world, avail=avail, actions=actions,
+                reward=jnp.where(active, reward, 0.0), done=ends_now, valid=active,
+            )
+        if record.units:
+            out["units"] = (
+                units.unit_positions, units.unit_health, units.unit_alive, actions,
+                jnp.where(is_attack, actions - FIRST_ATTACK_ACTION, -1), active,
+            )
+        # A finished env keeps its terminal state so nothing of a next episode leaks in.
+        keep = lambda new, old: jnp.where(
+            active.reshape(-1, *([1] * (new.ndim - 1))), new, old
+        )
+        n_state = jax.tree.map(keep, n_state, env_state)
+        carry = (n_obs, n_world, n_avail, n_state, hidden, active & ~done, stats)
+        return carry, out
+
+    carry = (obs, world, avail, env_state, hidden, active, stats)
+    carry, out = jax.lax.scan(step, carry, jax.random.split(step_key, spec.max_steps))
+    stats = carry[-1]
+    trace = None
+    if record.units:
+        pos, health, alive, actions, target, act = out["units"]
+        trace = UnitTrace(
+            positions=pos, health=health, alive=alive, actions=actions, attack_target=target,
+            active=act, unit_types=env_state.state.unit_types,
+            unit_teams=env_state.state.unit_teams,
+        )
+    return RolloutResult(stats=stats, transitions=out.get("transitions"), units=trace)
+
+
+def summarize(stats: EpisodeStats) -> dict[str, float]:
+    """Host-side means over envs, for logs and tables."""
+    return {
+        "mean_return": float(jnp.mean(stats.episode_return)),
+        "win_rate": float(jnp.mean(stats.won)),
+        "mean_allies_alive": float(jnp.mean(stats.allies_alive)),
+        "mean_length": float(jnp.mean(stats.length)),
+    }

@@ -1,0 +1,186 @@
+"""Pretraining a QMIX team against the heuristic enemy, PureJaxRL style.
+
+`make_pretrainer` returns pure functions; `run_updates` advances training by a traced number
+of updates, so it compiles once and the caller can show progress and test between chunks.
+One update = one epsilon-greedy rollout of `rollout_steps` in every env (auto-resetting, the
+envs carry on across updates), its segments into the replay buffer, then `gradient_steps`
+gradient steps on uniform minibatches, then the target network update.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from qmix_rl.config import PretrainConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.loss import qmix_loss, target_agent_q_values
+from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
+from qmix_rl.rollout import RolloutResult, greedy_rollout
+
+
+class EnvCarry(NamedTuple):
+    """The training envs between rollouts, batched over envs."""
+
+    obs: jax.Array
+    world: jax.Array
+    avail: jax.Array
+    env_state: object
+    hidden: jax.Array
+    first: jax.Array  # the next step starts a new episode
+
+
+class TrainState(NamedTuple):
+    params: TeamParams
+    target_params: TeamParams
+    opt_state: optax.OptState
+    buffer: ReplayBuffer
+    envs: EnvCarry
+    key: jax.Array
+    update: jax.Array  # updates done
+    env_steps: jax.Array
+
+
+class ChunkMetrics(NamedTuple):
+    loss_sum: jax.Array
+    trained_updates: jax.Array  # updates that took gradient steps (after learning_starts)
+
+
+class Pretrainer(NamedTuple):
+    init: Callable[[jax.Array], TrainState]
+    run_updates: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkMetrics]]
+    test: Callable[[TeamParams, jax.Array], RolloutResult]
+
+
+def make_optimizer(cfg: PretrainConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.radam(cfg.learning_rate))
+
+
+def epsilon(cfg: PretrainConfig, update: jax.Array) -> jax.Array:
+    decay_updates = jnp.maximum(cfg.eps_decay * cfg.num_updates, 1.0)
+    frac = jnp.clip(update / decay_updates, 0.0, 1.0)
+    return cfg.eps_start + frac * (cfg.eps_finish - cfg.eps_start)
+
+
+def explore_actions(key, q, avail, eps):
+    """Epsilon-greedy over available actions, one draw per agent."""
+    k_coin, k_rand = jax.random.split(key)
+    greedy = jnp.argmax(q, axis=-1)
+    random = jax.random.categorical(k_rand, jnp.where(avail, 0.0, -1e10), axis=-1)
+    return jnp.where(jax.random.uniform(k_coin, greedy.shape) < eps, random, greedy)
+
+
+def gradient_updates(
+    params: TeamParams,
+    target_params: TeamParams,
+    opt_state,
+    minibatches: Segment,
+    nets: TeamNetworks,
+    cfg_loss,
+    tx: optax.GradientTransformation,
+):
+    """Gradient steps on G minibatches (G, B, ...) against one fixed target network.
+    Shared with the QD policy-gradient emitter. Returns (params, opt_state, losses (G,))."""
+    target_q = target_agent_q_values(nets, target_params.agent, minibatches)
+    grad_fn = jax.value_and_grad(qmix_loss)
+
+    def step(carry, inputs):
+        params, opt_state = carry
+        batch, tq = inputs
+        loss, grads = grad_fn(params, target_params.mixer, tq, batch, nets, cfg_loss)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), (minibatches, target_q))
+    return params, opt_state, losses
+
+
+def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) -> Pretrainer:
+    cfg.validate()
+    tx = make_optimizer(cfg)
+    n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
+    step_envs = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=True))
+
+    def reset_envs(key) -> EnvCarry:
+        obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(key, n_envs))
+        return EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
+                        jnp.ones((n_envs,), bool))
+
+    def collect(params: TeamParams, envs: EnvCarry, key, eps) -> tuple[EnvCarry, Segment]:
+        start_hidden = jnp.where(envs.first[:, None, None], 0.0, envs.hidden)
+
+        def step(envs: EnvCarry, key):
+            k_act, k_env = jax.random.split(key)
+            hidden = jnp.where(envs.first[:, None, None], 0.0, envs.hidden)
+            hidden, q = nets.act_step(params.agent, hidden, envs.obs, envs.avail)
+            actions = explore_actions(k_act, q, envs.avail, eps)
+            obs, world, avail, env_state, reward, done = step_envs(
+                jax.random.split(k_env, n_envs), envs.env_state, actions
+            )
+            fields = dict(
+                obs=envs.obs, state=envs.world, avail=envs.avail, actions=actions,
+                reward=reward, done=done, first=envs.first, valid=jnp.ones_like(done),
+            )
+            return EnvCarry(obs, world, avail, env_state, hidden, done), fields
+
+        envs, fields = jax.lax.scan(step, envs, jax.random.split(key, n_steps))
+        batch_major = {k: jnp.swapaxes(v, 0, 1) for k, v in fields.items()}
+        return envs, Segment(**batch_major, hidden=start_hidden)
+
+    def init(key) -> TrainState:
+        k_params, k_env, k_seg, key = jax.random.split(key, 4)
+        params = nets.init(k_params)
+        envs = reset_envs(k_env)
+        _, example = collect(params, envs, k_seg, 1.0)
+        buffer = init_buffer(jax.tree.map(lambda x: x[0], example), cfg.buffer_size)
+        return TrainState(
+            params=params, target_params=params, opt_state=tx.init(params), buffer=buffer,
+            envs=envs, key=key, update=jnp.int32(0), env_steps=jnp.int32(0),
+        )
+
+    def one_update(ts: TrainState, metrics: ChunkMetrics):
+        key, k_collect, k_sample = jax.random.split(ts.key, 3)
+        envs, segments = collect(ts.params, ts.envs, k_collect, epsilon(cfg, ts.update))
+        buffer = add(ts.buffer, segments)
+        env_steps = ts.env_steps + n_envs * n_steps
+        can_learn = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
+
+        def learn(_):
+            minibatches = sample(buffer, k_sample, (cfg.gradient_steps, cfg.batch_size))
+            params, opt_state, losses = gradient_updates(
+                ts.params, ts.target_params, ts.opt_state, minibatches, nets, cfg.loss, tx
+            )
+            return params, opt_state, jnp.mean(losses)
+
+        def wait(_):
+            return ts.params, ts.opt_state, jnp.float32(0.0)
+
+        params, opt_state, loss = jax.lax.cond(can_learn, learn, wait, None)
+        update = ts.update + 1
+        due = (update % cfg.target_update_interval == 0) & can_learn
+        rate = cfg.tau if cfg.target_update == "soft" else 1.0
+        new_target = optax.incremental_update(params, ts.target_params, rate)
+        target = jax.tree.map(lambda n, o: jnp.where(due, n, o), new_target, ts.target_params)
+        ts = TrainState(params, target, opt_state, buffer, envs, key, update, env_steps)
+        metrics = ChunkMetrics(
+            loss_sum=metrics.loss_sum + jnp.where(can_learn, loss, 0.0),
+            trained_updates=metrics.trained_updates + can_learn,
+        )
+        return ts, metrics
+
+    @jax.jit
+    def run_updates(ts: TrainState, num_updates) -> tuple[TrainState, ChunkMetrics]:
+        metrics = ChunkMetrics(jnp.float32(0.0), jnp.int32(0))
+        return jax.lax.fori_loop(
+            0, num_updates, lambda _, c: one_update(*c), (ts, metrics)
+        )
+
+    @jax.jit
+    def test(params: TeamParams, key) -> RolloutResult:
+        return greedy_rollout(team_env, nets, params, key, cfg.test_envs)
+
+    return Pretrainer(init=jax.jit(init), run_updates=run_updates, test=test)

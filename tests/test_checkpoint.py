@@ -1,0 +1,89 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import TINY_NET, tiny_config
+from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, params_to_tensors, save_policy
+from qmix_rl.env import TeamEnv
+from qmix_rl.networks import TeamNetworks
+from qmix_rl.policy import load_policy
+from qmix_rl.pretrain import POLICY_FILE, run_pretraining
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory, tiny_trained, team_env):
+    path = tmp_path_factory.mktemp("ckpt") / "policy.safetensors"
+    save_policy(path, tiny_trained.params, team_env.spec, TINY_NET, tiny_config().to_dict())
+    return path
+
+
+def test_round_trip_is_bit_for_bit(saved, tiny_trained):
+    loaded = load_policy_checkpoint(saved, scenario="2s3z", network=TINY_NET)
+    a, b = params_to_tensors(tiny_trained.params), params_to_tensors(loaded.params)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].tobytes() == b[k].tobytes()
+    assert loaded.config == json.loads(json.dumps(tiny_config().to_dict()))
+
+
+def test_wrong_scenario_is_refused(saved):
+    with pytest.raises(CheckpointError, match="trained on scenario '2s3z', not '3s5z'"):
+        load_policy_checkpoint(saved, scenario="3s5z")
+
+
+def test_wrong_network_sizes_are_refused(saved):
+    with pytest.raises(CheckpointError, match="network sizes"):
+        load_policy_checkpoint(saved, network=TINY_NET.__class__(hidden_size=64))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "flip_header"])
+def test_damaged_file_is_a_clear_error(saved, tmp_path, damage):
+    raw = saved.read_bytes()
+    bad = tmp_path / "bad.safetensors"
+    if damage == "truncate":
+        bad.write_bytes(raw[: len(raw) // 2])
+    elif damage == "garbage":
+        bad.write_bytes(b"\x80\x04 not a checkpoint")
+    else:
+        bad.write_bytes(raw[:8] + b"{" * 16 + raw[24:])
+    with pytest.raises(CheckpointError, match="not a readable policy checkpoint"):
+        load_policy_checkpoint(bad)
+
+
+def test_missing_file_and_unknown_builtin_are_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_policy_checkpoint(tmp_path / "nope.safetensors")
+    with pytest.raises(CheckpointError, match="no bundled policy 'builtin:9z'"):
+        load_policy_checkpoint("builtin:9z")
+
+
+def test_public_policy_acts_in_a_raw_smax_loop(saved):
+    policy = load_policy(saved)
+    env = policy.make_env()
+    key = jax.random.PRNGKey(0)
+    obs, state = env.reset(key)
+    hidden = policy.initial_hidden()
+    for t in range(3):
+        avail = env.get_avail_actions(state)
+        actions, hidden = policy.act(hidden, obs, avail)
+        assert set(actions) == set(env.agents)
+        for agent, a in actions.items():
+            assert bool(avail[agent][int(a)])
+        obs, state, _, _, _ = env.step(jax.random.fold_in(key, t), state, actions)
+
+
+def test_same_seed_same_config_same_checkpoint(tmp_path):
+    cfg = tiny_config()
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        out.mkdir()
+        run_pretraining(cfg, out)
+        outs.append(load_policy_checkpoint(out / POLICY_FILE))
+    a, b = (params_to_tensors(o.params) for o in outs)
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a)
+    curves = [(tmp_path / n / "learning_curve.csv").read_text().splitlines() for n in "ab"]
+    strip = lambda lines: [",".join(l.split(",")[:4]) for l in lines]  # drop wall_time
+    assert strip(curves[0]) == strip(curves[1])

@@ -1,0 +1,48 @@
+"""End-to-end CLI behaviour as a user sees it: exit codes, messages, files."""
+
+import pytest
+from typer.testing import CliRunner
+
+from qd_cli.main import app
+
+runner = CliRunner()
+TINY = ["--hidden-size", "32", "--num-envs", "8", "--test-envs", "16", "--test-every", "0.5",
+        "--gradient-steps", "1"]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--scenario", "2s4z"], "valid scenarios are"),
+        (["--total-steps", "-5"], "--total-steps must be a whole number"),
+        (["--total-steps", "lots"], "--total-steps must be a number"),
+        (["--num-envs", "0"], "num_envs must be a positive integer"),
+        (["--test-every", "2"], "test_every"),
+    ],
+)
+def test_bad_options_fail_cleanly(args, message, tmp_path):
+    result = runner.invoke(app, ["pretrain", *args, "--out", str(tmp_path / "o")])
+    assert result.exit_code != 0
+    assert message in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
+    out = tmp_path / "run"
+    args = ["pretrain", *TINY, "--total-steps", "2048", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for name in ("policy.safetensors", "config.json", "learning_curve.csv", "learning_curve.png"):
+        assert (out / name).stat().st_size > 0
+    lines = (out / "learning_curve.csv").read_text().splitlines()
+    assert lines[0] == "env_steps,test_return,test_win_rate,loss,wall_time"
+    assert len(lines) == 1 + 3  # the untrained test plus one every 50 %
+    again = runner.invoke(app, args)
+    assert again.exit_code != 0 and "--overwrite" in again.output
+    assert runner.invoke(app, [*args, "--overwrite"]).exit_code == 0
+
+
+def test_help_shows_an_example():
+    result = runner.invoke(app, ["pretrain", "--help"])
+    assert result.exit_code == 0 and "Example: qd pretrain" in result.output
