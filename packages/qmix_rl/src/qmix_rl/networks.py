@@ -11,14 +11,16 @@ import numpy as np
 
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
+from qmix_rl.gru import gru_sequence
 
 
 class AgentQNetwork(nn.Module):
     """Recurrent per-agent Q-network over a whole sequence.
 
     The GRU follows flax's GRUCell equations, but its input-side gate projections are one
-    large matmul over all time steps outside the scan; only the hidden-side matmul is
-    sequential. On a CPU this is where most of the training time goes.
+    large matmul over all time steps outside the time loop; only the hidden-side matmul is
+    sequential, and its backward pass is hand-written (see gru.py). On a CPU this loop is
+    where most of the training time goes.
     """
 
     hidden_size: int
@@ -34,17 +36,9 @@ class AgentQNetwork(nn.Module):
         w_h = self.param("gru_hidden_kernel", nn.initializers.orthogonal(), (h_size, 3 * h_size))
         b_hn = self.param("gru_hidden_bias_n", nn.initializers.zeros_init(), (h_size,))
 
-        def gru_step(h, inputs):
-            gx, reset = inputs
-            h = jnp.where(reset[:, None], 0.0, h)
-            gh = h @ w_h
-            r = jax.nn.sigmoid(gx[:, :h_size] + gh[:, :h_size])
-            z = jax.nn.sigmoid(gx[:, h_size : 2 * h_size] + gh[:, h_size : 2 * h_size])
-            n = jnp.tanh(gx[:, 2 * h_size :] + r * (gh[:, 2 * h_size :] + b_hn))
-            h = (1.0 - z) * n + z * h
-            return h, h
-
-        hidden, hs = jax.lax.scan(gru_step, hidden, (gates_x, resets))
+        keep = 1.0 - resets.astype(gates_x.dtype)
+        hs = gru_sequence(gates_x, hidden, w_h, b_hn, keep)
+        hidden = hs[-1]
         q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0))(hs)
         return hidden, q
 

@@ -9,6 +9,7 @@ gradient steps on uniform minibatches, then the target network update.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
@@ -107,6 +108,9 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
 
     def reset_envs(key) -> EnvCarry:
         obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(key, n_envs))
+        # SMAX's reset yields some weakly typed leaves that a step makes strong; without
+        # this the second chunk of training would recompile.
+        env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
         return EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
                         jnp.ones((n_envs,), bool))
 
@@ -149,17 +153,20 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
         env_steps = ts.env_steps + n_envs * n_steps
         can_learn = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
 
-        def learn(_):
-            minibatches = sample(buffer, k_sample, (cfg.gradient_steps, cfg.batch_size))
+        # Sampled outside the cond: a buffer passed into a cond branch gets copied whole by
+        # XLA on every update, which cost more than the gradient steps themselves.
+        minibatches = sample(buffer, k_sample, (cfg.gradient_steps, cfg.batch_size))
+
+        def learn(minibatches):
             params, opt_state, losses = gradient_updates(
                 ts.params, ts.target_params, ts.opt_state, minibatches, nets, cfg.loss, tx
             )
             return params, opt_state, jnp.mean(losses)
 
-        def wait(_):
+        def wait(minibatches):
             return ts.params, ts.opt_state, jnp.float32(0.0)
 
-        params, opt_state, loss = jax.lax.cond(can_learn, learn, wait, None)
+        params, opt_state, loss = jax.lax.cond(can_learn, learn, wait, minibatches)
         update = ts.update + 1
         due = (update % cfg.target_update_interval == 0) & can_learn
         rate = cfg.tau if cfg.target_update == "soft" else 1.0
@@ -172,7 +179,9 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
         )
         return ts, metrics
 
-    @jax.jit
+    # The state is donated: the replay buffer (GBs at the thesis size) is updated in place
+    # instead of copied on every call. Callers must use the returned state only.
+    @partial(jax.jit, donate_argnums=0)
     def run_updates(ts: TrainState, num_updates) -> tuple[TrainState, ChunkMetrics]:
         metrics = ChunkMetrics(jnp.float32(0.0), jnp.int32(0))
         return jax.lax.fori_loop(
