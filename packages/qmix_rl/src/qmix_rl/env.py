@@ -6,15 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import contextlib
-import io
-
 import jax
 import jax.numpy as jnp
-
-# jaxmarl prints a note about optional environments on import; keep the CLI's output clean.
-with contextlib.redirect_stdout(io.StringIO()):
-    from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
+from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
 
 SCENARIOS: tuple[str, ...] = (
     "2s3z",

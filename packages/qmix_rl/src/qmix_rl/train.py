@@ -53,6 +53,8 @@ class ChunkMetrics(NamedTuple):
 
 class Pretrainer(NamedTuple):
     init: Callable[[jax.Array], TrainState]
+    # (params, EnvCarry, key, epsilon) -> (EnvCarry, Segment batch); exposed for benchmarks
+    collect: Callable
     run_updates: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkMetrics]]
     test: Callable[[TeamParams, jax.Array], RolloutResult]
 
@@ -192,4 +194,6 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
     def test(params: TeamParams, key) -> RolloutResult:
         return greedy_rollout(team_env, nets, params, key, cfg.test_envs)
 
-    return Pretrainer(init=jax.jit(init), run_updates=run_updates, test=test)
+    return Pretrainer(
+        init=jax.jit(init), collect=jax.jit(collect), run_updates=run_updates, test=test
+    )

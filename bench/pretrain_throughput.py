@@ -1,0 +1,82 @@
+"""Env steps/s and peak memory of the pretraining loop (collection + replay + updates).
+
+Default: the thesis configuration (2s3z, hidden 256, 16 envs x 128 steps, 8 gradient steps of
+batch 32, replay of 5000 segments). Compilation is excluded: two warm-up chunks first.
+
+    uv run python bench/pretrain_throughput.py [--hidden-size 64 --gradient-steps 2] [--updates 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+
+from qmix_rl.config import NetworkConfig, PretrainConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.networks import TeamNetworks
+from qmix_rl.replay import sample
+from qmix_rl.train import gradient_updates, make_optimizer, make_pretrainer
+
+
+def timed(fn, *args, repeat=3):
+    jax.block_until_ready(fn(*args))
+    start = time.perf_counter()
+    for _ in range(repeat):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeat
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", default="2s3z")
+    ap.add_argument("--hidden-size", type=int, default=256)
+    ap.add_argument("--num-envs", type=int, default=16)
+    ap.add_argument("--gradient-steps", type=int, default=8)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--buffer-size", type=int, default=5000)
+    ap.add_argument("--updates", type=int, default=5)
+    a = ap.parse_args()
+    cfg = PretrainConfig(
+        scenario=a.scenario, num_envs=a.num_envs, gradient_steps=a.gradient_steps,
+        batch_size=a.batch_size, buffer_size=a.buffer_size, learning_starts=0,
+        network=NetworkConfig(hidden_size=a.hidden_size),
+    )
+    team_env = TeamEnv(cfg.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.network)
+    trainer = make_pretrainer(cfg, team_env, nets)
+    state = trainer.init(jax.random.PRNGKey(0))
+    for n in (2, 1):  # compile, then the steady-state call
+        state, _ = trainer.run_updates(state, n)
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    state, _ = trainer.run_updates(state, a.updates)
+    jax.block_until_ready(state)
+    per_update = (time.perf_counter() - start) / a.updates
+
+    collect_s = timed(trainer.collect, state.params, state.envs, jax.random.PRNGKey(1), 0.1)
+    tx = make_optimizer(cfg)
+    minibatches = sample(state.buffer, jax.random.PRNGKey(2), (cfg.gradient_steps, cfg.batch_size))
+    grad_fn = jax.jit(lambda p, t, o, b: gradient_updates(p, t, o, b, nets, cfg.loss, tx))
+    grad_s = timed(grad_fn, state.params, state.target_params, state.opt_state, minibatches)
+    t, b, n = cfg.rollout_steps, cfg.batch_size, team_env.spec.num_agents
+    h, d, act = cfg.network.hidden_size, team_env.spec.obs_size, team_env.spec.num_actions
+    # Agent-network matmul FLOPs of one forward pass over a minibatch; a gradient step is
+    # about 3x (forward + backward) for the online net plus 1x for the target net.
+    fwd = 2 * t * b * n * (d * h + 2 * h * 3 * h + h * act)
+    gflops = cfg.gradient_steps * 4 * fwd / grad_s / 1e9
+    peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"config: {a.scenario}, hidden {h}, {cfg.num_envs} envs x {t} steps, "
+          f"{cfg.gradient_steps} gradient steps of batch {b}, buffer {cfg.buffer_size}")
+    print(f"env steps/s (training loop): {cfg.steps_per_update / per_update:,.0f}")
+    print(f"seconds per update: {per_update:.3f} (collect {collect_s:.3f}, "
+          f"gradient steps {grad_s:.3f}, rest {per_update - collect_s - grad_s:.3f})")
+    print(f"gradient-step agent-net GFLOP/s: {gflops:.1f}")
+    print(f"peak resident memory: {peak_gib:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()
