@@ -9,7 +9,8 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-console = Console(stderr=True)
+# soft_wrap: long paths in messages stay on one line, so they can be copied.
+console = Console(stderr=True, soft_wrap=True)
 
 
 class CliError(Exception):
