@@ -87,3 +87,14 @@ def test_same_seed_same_config_same_checkpoint(tmp_path):
     curves = [(tmp_path / n / "learning_curve.csv").read_text().splitlines() for n in "ab"]
     strip = lambda lines: [",".join(l.split(",")[:4]) for l in lines]  # drop wall_time
     assert strip(curves[0]) == strip(curves[1])
+
+
+def test_bundled_policy_loads_and_wins(team_env):
+    """builtin:2s3z is what the README promises: it loads and beats the heuristic enemy."""
+    from qmix_rl.rollout import greedy_rollout
+
+    policy = load_policy("builtin:2s3z")
+    assert policy.scenario == "2s3z" and policy.checkpoint.network.hidden_size == 64
+    stats = jax.jit(lambda p, k: greedy_rollout(policy.team_env, policy.nets, p, k, 64))(
+        policy.params, jax.random.PRNGKey(123)).stats
+    assert float(np.mean(stats.won)) > 0.5
