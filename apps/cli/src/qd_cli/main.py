@@ -7,6 +7,7 @@ import sys
 import typer
 
 from qd_cli.common import CliError, fail
+from qd_cli.evolve_cmd import evolve, export_elite
 from qd_cli.pretrain_cmd import pretrain
 
 app = typer.Typer(
@@ -23,6 +24,8 @@ def _root() -> None:
 
 
 app.command()(pretrain)
+app.command()(evolve)
+app.command("export-elite")(export_elite)
 
 
 # Typer runs commands inside its own exception handling; CliError must become a clean

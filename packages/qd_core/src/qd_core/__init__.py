@@ -1,4 +1,7 @@
-"""qd_core: MAP-Elites over SMAX QMIX teams. So far: scoring (fitness and descriptors) and the
-thesis' grid; the emitters and the evolve loop are still to come."""
+"""qd_core: MAP-Elites over SMAX QMIX teams (QDax), with a QMIX policy-gradient emitter and
+Iso+LineDD, seeded with pretrained policies, over the thesis' 10x10 grid.
+
+Public entry points: `run_evolution` (qd_core.run), `load_repertoire` / `export_elite`
+(qd_core.repertoire), `EvolveConfig` (qd_core.evolve)."""
 
 __version__ = "0.1.0"

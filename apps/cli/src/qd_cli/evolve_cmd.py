@@ -1,0 +1,207 @@
+"""`qd evolve`: MAP-Elites over QMIX teams, seeded with pretrained policies, resumable;
+`qd export-elite`: one elite of a run as a standalone policy checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from click.core import ParameterSource
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from qd_cli.common import CliError, console, parse_count, prepare_out_dir
+
+# Options that define the search; on --resume they come from the run directory.
+_FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_sigma",
+                    "line_sigma", "seed_policy", "random_init", "seed", "hidden_size",
+                    "mixer_embed_dim", "mixer_hypernet_hidden",
+                    "gradient_steps", "minibatch_episodes", "buffer_episodes", "learning_rate",
+                    "checkpoint_every", "chunk_iterations", "out", "overwrite")
+
+
+def evolve(
+    ctx: typer.Context,
+    scenario: str = typer.Option("2s3z", help="SMAX scenario."),
+    total_steps: str = typer.Option(
+        "1e8", help="Env steps (iterations x batch x envs x 100). On --resume, extends the run."),
+    num_envs: int = typer.Option(16, help="Scoring envs per offspring, one episode each."),
+    batch_size: int = typer.Option(5, help="Offspring per iteration (PG + GA)."),
+    pg_offspring: int = typer.Option(3, help="Offspring from the QMIX policy-gradient emitter."),
+    iso_sigma: float = typer.Option(0.005, help="Iso+LineDD isotropic noise."),
+    line_sigma: float = typer.Option(0.05, help="Iso+LineDD line noise."),
+    seed_policy: List[str] = typer.Option(
+        [], help="Policy checkpoint (or builtin:<scenario>) put in the initial population; "
+                 "repeatable."),
+    random_init: int = typer.Option(5, help="Random genotypes in the initial population."),
+    hidden_size: Optional[int] = typer.Option(
+        None, help="GRU hidden size; default the seed policy's, else 256."),
+    mixer_embed_dim: Optional[int] = typer.Option(
+        None, help="Mixer embedding size; default the seed policy's, else 16."),
+    mixer_hypernet_hidden: Optional[int] = typer.Option(
+        None, help="Mixer hypernetwork hidden size; default the seed policy's, else 64."),
+    gradient_steps: int = typer.Option(10, help="QMIX gradient steps per PG offspring."),
+    minibatch_episodes: int = typer.Option(32, help="Episodes per PG minibatch."),
+    buffer_episodes: int = typer.Option(4000, help="Replay capacity in episodes."),
+    learning_rate: float = typer.Option(5e-5, help="Adam learning rate of the PG emitter."),
+    seed: int = typer.Option(0, help="PRNG seed: same seed and options, same repertoire."),
+    checkpoint_every: int = typer.Option(100, help="Iterations between resumable checkpoints."),
+    chunk_iterations: int = typer.Option(10, help="Iterations per compiled call (progress)."),
+    out: Path = typer.Option(Path("runs/evolve"), help="Run directory to write."),
+    resume: Optional[Path] = typer.Option(None, help="Continue the run in this directory."),
+    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+) -> None:
+    """Fill a 10x10 grid of (movement share, ally spread) with strong QMIX teams.
+
+    Writes metrics.csv, repertoire.safetensors, run_state.safetensors, heatmap.png and
+    curves.png into --out.
+
+    Example: qd evolve --seed-policy builtin:2s3z --total-steps 2e6 --out runs/evo
+    """
+    from qd_core.emitters import EmitterConfig
+    from qd_core.evolve import EvolveConfig
+    from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
+    from qd_core.run import load_seed_policies, read_run_config, run_evolution
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.config import NetworkConfig
+    from qmix_rl.env import UnknownScenarioError
+
+    seeds = []
+    try:
+        steps = parse_count(total_steps, "--total-steps")
+        if resume is not None:
+            given = [n for n in _FIXED_ON_RESUME
+                     if ctx.get_parameter_source(n) == ParameterSource.COMMANDLINE]
+            if given:
+                names = ", ".join("--" + n.replace("_", "-") for n in given)
+                raise CliError(f"{names} cannot be changed on --resume: the run's own "
+                               f"config.json fixes them (only --total-steps may extend it)")
+            out = Path(resume)
+            cfg, run_config = read_run_config(out)
+            if not (out / RUN_STATE_FILE).is_file():
+                raise CliError(f"{out} has no {RUN_STATE_FILE} to resume from")
+            if ctx.get_parameter_source("total_steps") == ParameterSource.COMMANDLINE:
+                cfg = replace(cfg, total_steps=steps)
+            seed_refs = run_config.get("seed_policies", [])
+        else:
+            if batch_size < pg_offspring:
+                raise CliError(f"--batch-size ({batch_size}) must be at least --pg-offspring "
+                               f"({pg_offspring}); the rest are Iso+LineDD offspring")
+            if pg_offspring < 0:
+                raise CliError(f"--pg-offspring cannot be negative, got {pg_offspring}")
+            from qmix_rl.env import check_scenario
+
+            check_scenario(scenario)
+            sizes = {k: v for k, v in (("hidden_size", hidden_size),
+                                       ("mixer_embed_dim", mixer_embed_dim),
+                                       ("mixer_hypernet_hidden", mixer_hypernet_hidden))
+                     if v is not None}
+            seeds, network = load_seed_policies(seed_policy, scenario)
+            if network is not None and any(getattr(network, k) != v for k, v in sizes.items()):
+                raise CliError(
+                    f"the seed policy fixes the network sizes {network.__dict__}; drop the "
+                    f"size options or pass a seed policy with sizes {sizes}")
+            network = network or NetworkConfig(**sizes)
+            cfg = EvolveConfig(
+                scenario=scenario, total_steps=steps, num_envs=num_envs,
+                random_init=random_init, seed=seed, checkpoint_every=checkpoint_every,
+                chunk_iterations=chunk_iterations, network=network,
+                emitter=EmitterConfig(
+                    pg_offspring=pg_offspring, ga_offspring=batch_size - pg_offspring,
+                    gradient_steps=gradient_steps, minibatch_episodes=minibatch_episodes,
+                    buffer_episodes=buffer_episodes, learning_rate=learning_rate,
+                    iso_sigma=iso_sigma, line_sigma=line_sigma,
+                ),
+            )
+            if random_init + len(seeds) == 0:
+                raise CliError("the initial population is empty: give --random-init > 0 "
+                               "or a --seed-policy")
+            seed_refs = list(seed_policy)
+        cfg.validate()
+    except UnknownScenarioError as e:
+        raise CliError(str(e)) from None
+    except (CheckpointError, RepertoireError) as e:
+        raise CliError(str(e)) from None
+    except ValueError as e:
+        raise CliError(f"bad option: {e}") from None
+    if resume is None:
+        out = prepare_out_dir(out, overwrite)
+
+    per_iteration = cfg.env_steps_per_iteration(100)
+    total_iterations = cfg.total_iterations(100)
+    console.print(
+        f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
+        f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
+        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG), hidden "
+        f"{cfg.network.hidden_size}, seeds: {', '.join(seed_refs) or 'none'}; writing to {out}"
+    )
+    columns = (
+        TextColumn("[progress.description]{task.description}"), BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} it"),
+        TextColumn("{task.fields[rate]:,.0f} steps/s"),
+        TextColumn("cov {task.fields[cov]:.0f}% max {task.fields[best]:.2f} "
+                   "QD {task.fields[qd]:.1f}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task("evolve", total=total_iterations, rate=0.0, cov=0.0, best=0.0, qd=0.0)
+
+        def on_progress(p):
+            bar.update(task, completed=p.iteration, rate=p.steps_per_second, cov=p.coverage,
+                       best=p.max_fitness, qd=p.qd_score)
+            if not console.is_terminal:  # a log file gets plain lines instead of a bar
+                console.print(
+                    f"iteration {p.iteration:,}/{p.total_iterations:,}, {p.env_steps:,} env "
+                    f"steps, {p.steps_per_second:,.0f} steps/s, coverage {p.coverage:.0f}%, "
+                    f"max fitness {p.max_fitness:.3f}, QD score {p.qd_score:.2f}"
+                    + (" (checkpoint saved)" if p.checkpointed else "")
+                )
+
+        try:
+            summary = run_evolution(cfg, out, seeds, seed_refs, on_progress,
+                                    resume=resume is not None)
+        except RepertoireError as e:
+            raise CliError(str(e)) from None
+        except KeyboardInterrupt:
+            bar.stop()
+            console.print(f"[yellow]interrupted[/]: the last checkpoint is in {out}; continue "
+                          f"with `qd evolve --resume {out}`")
+            raise typer.Exit(code=130) from None
+    final = summary["final"]
+    console.print(
+        f"done: {summary['iteration']:,} iterations, {summary['env_steps']:,} env steps in "
+        f"{summary['wall_time']:.0f} s; coverage {final['coverage']:.0f}%, max fitness "
+        f"{final['max_fitness']:.3f}, QD score {final['qd_score']:.2f}. "
+        f"Repertoire: {summary['repertoire']}"
+    )
+
+
+def export_elite(
+    run_dir: Path = typer.Argument(..., help="An evolve run directory (or repertoire file)."),
+    cell: Optional[int] = typer.Option(None, help="Grid cell (col + 10*row); default the best."),
+    out: Path = typer.Option(..., help="Policy checkpoint to write (.safetensors)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+) -> None:
+    """Write one elite as a policy checkpoint that qmix_rl.load_policy and --seed-policy read.
+
+    Example: qd export-elite runs/evo --cell 32 --out elite32.safetensors
+    """
+    from qd_core.repertoire import RepertoireError, export_elite as write_elite, load_repertoire
+
+    if out.exists() and not overwrite:
+        raise CliError(f"{out} already exists; pass --overwrite to replace it")
+    try:
+        repertoire = load_repertoire(run_dir)
+        if cell is None:
+            cells = repertoire.cells()
+            if not len(cells):
+                raise CliError(f"the repertoire in {run_dir} is empty")
+            cell = int(cells[0])
+        path = write_elite(repertoire, cell, out)
+    except RepertoireError as e:
+        raise CliError(str(e)) from None
+    except OSError as e:
+        raise CliError(f"cannot write {out}: {e.strerror}") from None
+    console.print(f"cell {cell} (fitness {repertoire.fitness[cell]:.3f}, descriptor "
+                  f"{repertoire.descriptor[cell].round(3).tolist()}) written to {path}")

@@ -1,0 +1,140 @@
+"""Emitters on QDax's API: the QMIX policy-gradient emitter and the thesis' Iso+LineDD.
+
+The PG emitter keeps the shared replay buffer of scored episodes in its state. For each
+offspring it picks a parent from the repertoire, takes `gradient_steps` QMIX gradient steps
+on fresh minibatches with the parent itself as the (fixed) target network, and returns
+tau * trained + (1 - tau) * parent. Its keys come from MAP-Elites' key of the iteration,
+so every iteration draws new minibatches (the thesis' emitter reused one key forever).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+from qdax.core.emitters.emitter import Emitter, EmitterState
+from qdax.core.emitters.multi_emitter import MultiEmitter
+from qdax.core.emitters.mutation_operators import isoline_variation
+from qdax.core.emitters.standard_emitters import MixingEmitter
+
+from qmix_rl.config import QmixLossConfig
+from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
+from qmix_rl.rollout import Transitions
+from qmix_rl.train import gradient_updates
+
+
+@dataclass(frozen=True)
+class EmitterConfig:
+    pg_offspring: int = 3
+    ga_offspring: int = 2
+    gradient_steps: int = 10
+    minibatch_episodes: int = 32
+    learning_rate: float = 5e-5
+    max_grad_norm: float = 10.0
+    tau: float = 0.1  # offspring = tau * trained + (1 - tau) * parent
+    buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
+    iso_sigma: float = 0.005
+    line_sigma: float = 0.05
+
+    @property
+    def batch_size(self) -> int:
+        return self.pg_offspring + self.ga_offspring
+
+
+def episodes_to_segments(episodes: Transitions, hidden_size: int) -> Segment:
+    """Scored episodes (P, T, E, ...) time-major per genotype -> segments (P*E, T, ...).
+    Each starts an episode at t=0 with a zero GRU state."""
+
+    def flat(x):
+        x = jnp.swapaxes(x, 1, 2)  # (P, E, T, ...)
+        return x.reshape(-1, *x.shape[2:])
+
+    obs = flat(episodes.obs)
+    n, t, agents = obs.shape[:3]
+    first = jnp.zeros((n, t), bool).at[:, 0].set(True)
+    return Segment(
+        obs=obs, state=flat(episodes.state), avail=flat(episodes.avail),
+        actions=flat(episodes.actions).astype(jnp.int32), reward=flat(episodes.reward),
+        done=flat(episodes.done), first=first, valid=flat(episodes.valid),
+        hidden=jnp.zeros((n, agents, hidden_size)),
+    )
+
+
+class QmixEmitterState(EmitterState):
+    buffer: ReplayBuffer
+
+
+class QmixPGEmitter(Emitter):
+    """QMIX policy-gradient offspring from repertoire parents (see module docstring)."""
+
+    def __init__(self, cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
+                 example_segment: Segment):
+        self._cfg = cfg
+        self._nets = nets
+        self._loss = loss
+        self._example = example_segment
+        self._tx = optax.chain(
+            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate)
+        )
+
+    @property
+    def batch_size(self) -> int:
+        return self._cfg.pg_offspring
+
+    @property
+    def use_all_data(self) -> bool:
+        return True  # every scored episode enters the replay buffer
+
+    def init(self, key, repertoire, genotypes, fitnesses, descriptors, extra_scores):
+        buffer = init_buffer(self._example, self._cfg.buffer_episodes)
+        state = QmixEmitterState(buffer=buffer)
+        return self.state_update(state, repertoire, genotypes, fitnesses, descriptors,
+                                 extra_scores)
+
+    def improve(self, parent: TeamParams, buffer: ReplayBuffer, key) -> TeamParams:
+        """One PG offspring of `parent`; the parent is the fixed target network."""
+        cfg = self._cfg
+        minibatches = sample(buffer, key, (cfg.gradient_steps, cfg.minibatch_episodes))
+        trained, _, _ = gradient_updates(
+            parent, parent, self._tx.init(parent), minibatches, self._nets, self._loss, self._tx
+        )
+        return optax.incremental_update(trained, parent, cfg.tau)
+
+    def emit(self, repertoire, emitter_state: QmixEmitterState, key):
+        k_select, k_train = jax.random.split(key)
+        parents = repertoire.select(k_select, self._cfg.pg_offspring).genotypes
+        keys = jax.random.split(k_train, self._cfg.pg_offspring)
+        offspring = jax.vmap(self.improve, in_axes=(0, None, 0))(
+            parents, emitter_state.buffer, keys
+        )
+        return offspring, {}
+
+    def state_update(self, emitter_state, repertoire=None, genotypes=None, fitnesses=None,
+                     descriptors=None, extra_scores: Optional[dict] = None):
+        segments = episodes_to_segments(extra_scores["episodes"], self._nets.net.hidden_size)
+        return emitter_state.replace(buffer=add(emitter_state.buffer, segments))
+
+
+def ga_variation(cfg: EmitterConfig):
+    """Iso+LineDD (eq 3.6): x1 + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (x2 - x1)."""
+    return partial(isoline_variation, iso_sigma=cfg.iso_sigma, line_sigma=cfg.line_sigma)
+
+
+def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
+                 example_segment: Segment) -> Emitter:
+    """PG and Iso+LineDD offspring side by side through QDax's MultiEmitter."""
+    ga = MixingEmitter(
+        mutation_fn=lambda x, k: x,  # unused: every GA offspring is a variation (eq 3.6)
+        variation_fn=ga_variation(cfg),
+        variation_percentage=1.0,
+        batch_size=cfg.ga_offspring,
+    )
+    emitters = [QmixPGEmitter(cfg, nets, loss, example_segment)] if cfg.pg_offspring else []
+    if cfg.ga_offspring:
+        emitters.append(ga)
+    return MultiEmitter(tuple(emitters))

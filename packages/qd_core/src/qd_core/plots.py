@@ -1,0 +1,74 @@
+"""Figures of a run: the fitness heat map over the grid and the metric curves."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from qd_core.grid import GRID_SHAPE
+from qmix_rl.checkpoint import atomic_write_bytes
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never needs a display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    plt = _pyplot()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
+    """Fitness per cell (row = ally spread, col = movement share, cell 0 bottom-left);
+    every cell shows its index, filled cells also their fitness."""
+    plt = _pyplot()
+    rows, cols = GRID_SHAPE
+    grid = np.asarray(fitness, float).reshape(rows, cols)  # index = col + cols * row
+    shown = np.ma.masked_invalid(np.where(np.isfinite(grid), grid, np.nan))
+    fig, ax = plt.subplots(figsize=(7.5, 6.5))
+    cmap = plt.get_cmap("viridis").with_extremes(bad="#dddddd")  # empty cells in grey
+    image = ax.imshow(shown, origin="lower", cmap=cmap, vmin=0.0, vmax=3.0,
+                      extent=(0, 1, 0, 1), aspect="equal")
+    for r in range(rows):
+        for c in range(cols):
+            x, y = (c + 0.5) / cols, (r + 0.5) / rows
+            value = grid[r, c]
+            label = f"{c + cols * r}" + (f"\n{value:.2f}" if np.isfinite(value) else "")
+            dark = np.isfinite(value) and value < 1.8
+            ax.text(x, y, label, ha="center", va="center", fontsize=7,
+                    color="white" if dark else "black")
+    ax.set_xticks(np.linspace(0, 1, cols + 1))
+    ax.set_yticks(np.linspace(0, 1, rows + 1))
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("movement share (movement / (movement + attack) actions)")
+    ax.set_ylabel("ally spread (mean pairwise distance / 8)")
+    ax.set_title(title)
+    fig.colorbar(image, ax=ax, label="fitness (max 3)")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_curves(path: Path, rows: list[dict], title: str) -> None:
+    plt = _pyplot()
+    steps = [r["env_steps"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, (key, label) in zip(axes, (("coverage", "coverage (%)"),
+                                       ("max_fitness", "max fitness"),
+                                       ("qd_score", "QD score (offset 1)"))):
+        ax.plot(steps, [r[key] for r in rows], color="tab:blue")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)

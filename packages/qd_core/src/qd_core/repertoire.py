@@ -1,0 +1,193 @@
+"""The repertoire file and the run-state checkpoint, both safetensors plus JSON metadata.
+
+`repertoire.safetensors` (format "qd_core.repertoire", version 1), one row per grid cell:
+  genotype/agent/...  genotype/mixer/...   each team's parameters, leading axis = cell
+  fitness (C,)        -inf for an empty cell
+  descriptor (C, 2)   movement share, ally spread of the stored elite
+  centroid (C, 2)     the cell's centre; cell index = col + 10 * row
+metadata: format, format_version, package_version, scenario, spec, network, config (JSON).
+
+`run_state.safetensors` holds every array of the loop state (repertoire, emitter state with
+its replay buffer, PRNG key) under its pytree path, and in its metadata the iteration and the
+metrics rows so far. Loading checks every name, shape and dtype against a freshly built
+template, so a file from another config is refused rather than half-used.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import numpy as np
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from qd_core import __version__
+from qmix_rl.checkpoint import (
+    atomic_write_bytes, params_to_tensors, save_policy, tensors_to_params,
+)
+from qmix_rl.config import NetworkConfig
+from qmix_rl.env import TeamSpec
+from qmix_rl.networks import TeamParams
+
+REPERTOIRE_FILE = "repertoire.safetensors"
+RUN_STATE_FILE = "run_state.safetensors"
+REPERTOIRE_FORMAT = "qd_core.repertoire"
+RUN_STATE_FORMAT = "qd_core.run_state"
+FORMAT_VERSION = 1
+
+
+class RepertoireError(ValueError):
+    """A repertoire or run-state file that is missing, damaged or from another setup."""
+
+
+def _read(path: Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    if not path.is_file():
+        raise RepertoireError(f"{kind} file {str(path)!r} does not exist")
+    try:
+        tensors = st_load(path.read_bytes())
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        raise RepertoireError(f"{str(path)!r} is not a readable {kind} file (damaged?): {e}") from None
+    return tensors, meta
+
+
+def _check_format(path: Path, meta: dict, fmt: str) -> None:
+    if meta.get("format") != fmt:
+        raise RepertoireError(f"{str(path)!r} is not a {fmt} file (format {meta.get('format')!r})")
+    if meta.get("format_version") != str(FORMAT_VERSION):
+        raise RepertoireError(
+            f"{str(path)!r} has format version {meta.get('format_version')}; this qd_core "
+            f"reads version {FORMAT_VERSION}"
+        )
+
+
+@dataclass
+class Repertoire:
+    """A loaded repertoire: numpy arrays indexed by cell, plus what made them."""
+
+    genotypes: TeamParams  # leaves (C, ...)
+    fitness: np.ndarray
+    descriptor: np.ndarray
+    centroid: np.ndarray
+    spec: TeamSpec
+    network: NetworkConfig
+    config: dict
+    package_version: str
+    path: Optional[Path] = None
+
+    @property
+    def filled(self) -> np.ndarray:
+        return np.isfinite(self.fitness)
+
+    def cells(self) -> np.ndarray:
+        """Indices of the filled cells, best first."""
+        idx = np.flatnonzero(self.filled)
+        return idx[np.argsort(-self.fitness[idx], kind="stable")]
+
+    def elite(self, cell: int) -> TeamParams:
+        if not 0 <= cell < len(self.fitness):
+            raise RepertoireError(f"cell {cell} is outside the grid (0..{len(self.fitness) - 1})")
+        if not self.filled[cell]:
+            filled = ", ".join(str(c) for c in sorted(self.cells()))
+            raise RepertoireError(f"cell {cell} is empty; filled cells: {filled or 'none'}")
+        return jax.tree.map(lambda x: np.asarray(x[cell]), self.genotypes)
+
+
+def save_repertoire(path: Path, repertoire, spec: TeamSpec, network: NetworkConfig,
+                    config: dict) -> Path:
+    """Write a QDax MapElitesRepertoire (or anything with the same fields) atomically."""
+    genotypes = jax.device_get(repertoire.genotypes)
+    tensors = {f"genotype/{k}": v for k, v in params_to_tensors(genotypes).items()}
+    tensors["fitness"] = np.asarray(repertoire.fitnesses, np.float32).reshape(-1)
+    tensors["descriptor"] = np.asarray(repertoire.descriptors, np.float32)
+    tensors["centroid"] = np.asarray(repertoire.centroids, np.float32)
+    meta = {
+        "format": REPERTOIRE_FORMAT, "format_version": str(FORMAT_VERSION),
+        "package_version": __version__, "scenario": spec.scenario,
+        "spec": json.dumps(spec.to_dict()), "network": json.dumps(network.__dict__),
+        "config": json.dumps(config),
+    }
+    atomic_write_bytes(Path(path), st_save(tensors, metadata=meta))
+    return Path(path)
+
+
+def load_repertoire(path: str | Path) -> Repertoire:
+    """Load `repertoire.safetensors`, given the file or the run directory holding it."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / REPERTOIRE_FILE
+    tensors, meta = _read(path, "repertoire")
+    _check_format(path, meta, REPERTOIRE_FORMAT)
+    try:
+        spec = TeamSpec(**json.loads(meta["spec"]))
+        network = NetworkConfig(**json.loads(meta["network"]))
+        config = json.loads(meta["config"])
+        genotypes = tensors_to_params(
+            {k[len("genotype/"):]: v for k, v in tensors.items() if k.startswith("genotype/")}
+        )
+        fitness, descriptor, centroid = (tensors[k] for k in ("fitness", "descriptor", "centroid"))
+    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+        raise RepertoireError(f"{str(path)!r} is damaged: missing or bad entry {e}") from None
+    cells = fitness.shape[0]
+    if descriptor.shape != (cells, 2) or centroid.shape != (cells, 2) or any(
+        x.shape[0] != cells for x in jax.tree.leaves(genotypes)
+    ):
+        raise RepertoireError(f"{str(path)!r} is damaged: arrays disagree on the number of cells")
+    return Repertoire(genotypes, fitness, descriptor, centroid, spec, network, config,
+                      meta.get("package_version", "?"), path)
+
+
+def export_elite(repertoire: Repertoire, cell: int, out: Path) -> Path:
+    """Write one elite as a standalone policy checkpoint that `qmix_rl.load_policy` reads."""
+    params = repertoire.elite(cell)
+    extra = {
+        "source": str(repertoire.path), "cell": int(cell),
+        "fitness": float(repertoire.fitness[cell]),
+        "descriptor": [float(x) for x in repertoire.descriptor[cell]],
+    }
+    return save_policy(Path(out), params, repertoire.spec, repertoire.network,
+                       repertoire.config, extra)
+
+
+# --- run state --------------------------------------------------------------------------
+
+def _flat_with_names(tree: Any) -> dict[str, np.ndarray]:
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))[0]
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in leaves}
+
+
+def save_run_state(path: Path, state: Any, info: dict) -> None:
+    meta = {"format": RUN_STATE_FORMAT, "format_version": str(FORMAT_VERSION),
+            "package_version": __version__, "info": json.dumps(info)}
+    atomic_write_bytes(Path(path), st_save(_flat_with_names(state), metadata=meta))
+
+
+def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:
+    """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from the file."""
+    tensors, meta = _read(Path(path), "run state")
+    _check_format(Path(path), meta, RUN_STATE_FORMAT)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for p, want in paths:
+        name = jax.tree_util.keystr(p)
+        got = tensors.get(name)
+        if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
+            raise RepertoireError(
+                f"{str(path)!r} does not match this run's config at {name} (expected "
+                f"{tuple(want.shape)} {want.dtype}, found "
+                f"{None if got is None else (got.shape, got.dtype)})"
+            )
+        leaves.append(got)
+    if len(tensors) != len(leaves):
+        raise RepertoireError(f"{str(path)!r} holds arrays this run does not have")
+    try:
+        info = json.loads(meta["info"])
+    except (KeyError, json.JSONDecodeError) as e:
+        raise RepertoireError(f"{str(path)!r} has damaged metadata: {e}") from None
+    return jax.tree_util.tree_unflatten(treedef, leaves), info

@@ -1,0 +1,181 @@
+"""A MAP-Elites run on disk: start, compiled chunks, checkpoints, resume.
+
+Files in the run directory (all written atomically):
+  config.json              the resolved EvolveConfig and the seed policies used
+  metrics.csv              iteration, env_steps, coverage, max_fitness, qd_score, wall_time
+  repertoire.safetensors   the grid of elites (see repertoire.py; `load_repertoire`)
+  run_state.safetensors    everything needed to resume (repertoire, emitter state, replay
+                           buffer, PRNG key, iteration, metrics), every `checkpoint_every`
+  heatmap.png, curves.png  fitness over the grid; coverage, max fitness, QD score vs env steps
+
+Resuming from `run_state.safetensors` replays the same PRNG stream from the saved key, so a
+killed and resumed run ends with the same repertoire as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import jax
+import numpy as np
+
+from qd_core.evolve import METRIC_NAMES, EvolveConfig, initial_population, make_evolution
+from qd_core.plots import plot_curves, plot_heatmap
+from qd_core.repertoire import (
+    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, save_repertoire,
+    save_run_state,
+)
+from qmix_rl.checkpoint import CheckpointError, atomic_write_text, load_policy_checkpoint
+from qmix_rl.config import NetworkConfig
+from qmix_rl.networks import TeamParams
+
+CONFIG_FILE = "config.json"
+METRICS_COLUMNS = ("iteration", "env_steps", *METRIC_NAMES, "wall_time")
+
+
+@dataclass
+class EvolveProgress:
+    iteration: int
+    total_iterations: int
+    env_steps: int
+    total_steps: int
+    steps_per_second: float
+    coverage: float
+    max_fitness: float
+    qd_score: float
+    checkpointed: bool
+
+
+def load_seed_policies(refs: Sequence[str], scenario: str,
+                       network: Optional[NetworkConfig] = None
+                       ) -> tuple[list[TeamParams], Optional[NetworkConfig]]:
+    """Load and check seed checkpoints (paths or `builtin:<scenario>`). The first one fixes
+    the network sizes unless `network` is given; every one must match them and the
+    scenario. Raises qmix_rl's CheckpointError with the reason."""
+    params = []
+    for ref in refs:
+        ckpt = load_policy_checkpoint(ref, scenario=scenario, network=network)
+        network = ckpt.network
+        params.append(ckpt.params)
+    return params, network
+
+
+def read_run_config(run_dir: Path) -> tuple[EvolveConfig, dict]:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise RepertoireError(f"{str(run_dir)!r} is not an evolve run directory (no {CONFIG_FILE})")
+    try:
+        raw = json.loads(path.read_text())
+        return EvolveConfig.from_dict(raw["evolve"]), raw
+    except (KeyError, TypeError, ValueError) as e:
+        raise RepertoireError(f"{str(path)!r} is damaged: {e}") from None
+
+
+def write_metrics(out: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(out / "metrics.csv", buf.getvalue())
+
+
+def run_evolution(
+    cfg: EvolveConfig,
+    out: Path,
+    seeds: Sequence[TeamParams] = (),
+    seed_refs: Sequence[str] = (),
+    on_progress: Callable[[EvolveProgress], None] = lambda p: None,
+    resume: bool = False,
+) -> dict:
+    """Run (or with `resume`, continue) MAP-Elites into `out`, which must exist. Returns a
+    summary dict. Raises KeyboardInterrupt through, with the last checkpoint intact."""
+    out = Path(out)
+    start = time.perf_counter()
+    ev = make_evolution(cfg)
+    spec = ev.team_env.spec
+    cfg.validate(spec.max_steps)
+    per_iteration = cfg.env_steps_per_iteration(spec.max_steps)
+    total = cfg.total_iterations(spec.max_steps)
+    key_shape = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+
+    if resume:
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape), x.dtype),
+                           jax.eval_shape(ev.nets.init, key_shape))
+        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, one, key_shape)
+        template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
+        state, info = load_run_state(out / RUN_STATE_FILE, template)
+        repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))
+        iteration, rows, wall_offset = info["iteration"], info["metrics"], info["wall_time"]
+        seed_refs = info.get("seed_policies", [])
+    else:
+        k_population, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
+        population = initial_population(ev.nets, cfg.random_init, seeds, k_population)
+        repertoire, emitter_state, m = ev.init(population, k_init)
+        iteration, wall_offset = 0, 0.0
+        rows = [dict(iteration=0, env_steps=0, **{k: float(m[k]) for k in METRIC_NAMES},
+                     wall_time=round(time.perf_counter() - start, 3))]
+    run_config = {"evolve": cfg.to_dict(), "seed_policies": list(seed_refs)}
+    atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
+
+    def wall() -> float:
+        return round(wall_offset + time.perf_counter() - start, 3)
+
+    def checkpoint() -> None:
+        save_run_state(out / RUN_STATE_FILE,
+                       {"repertoire": repertoire, "emitter_state": emitter_state, "key": key},
+                       {"iteration": iteration, "metrics": rows, "wall_time": wall(),
+                        "seed_policies": list(seed_refs)})
+        save_repertoire(out / REPERTOIRE_FILE, repertoire, spec, cfg.network, run_config)
+        write_metrics(out, rows)
+
+    title = f"MAP-Elites on {cfg.scenario}"
+
+    def figures() -> None:
+        plot_heatmap(out / "heatmap.png", np.asarray(repertoire.fitnesses),
+                     f"{title}: fitness of the elites, iteration {iteration}")
+        plot_curves(out / "curves.png", rows, title)
+
+    if not resume:
+        checkpoint()
+    write_metrics(out, rows)
+    rate_t, rate_it = time.perf_counter(), iteration
+    while iteration < total:
+        next_checkpoint = (iteration // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        n = min(cfg.chunk_iterations, next_checkpoint - iteration, total - iteration)
+        repertoire, emitter_state, key, metrics = ev.run_iterations(
+            repertoire, emitter_state, key, n
+        )
+        metrics = {k: np.asarray(v)[:n] for k, v in metrics.items()}
+        now = wall()
+        for i in range(n):
+            it = iteration + i + 1
+            rows.append(dict(iteration=it, env_steps=it * per_iteration,
+                             **{k: float(metrics[k][i]) for k in METRIC_NAMES}, wall_time=now))
+        iteration += n
+        checkpointed = iteration % cfg.checkpoint_every == 0 or iteration == total
+        if checkpointed:
+            checkpoint()
+            figures()
+        else:
+            write_metrics(out, rows)
+        t = time.perf_counter()
+        rate = (iteration - rate_it) * per_iteration / max(t - rate_t, 1e-9)
+        rate_t, rate_it = t, iteration
+        last = rows[-1]
+        on_progress(EvolveProgress(iteration, total, iteration * per_iteration,
+                                   total * per_iteration, rate, last["coverage"],
+                                   last["max_fitness"], last["qd_score"], checkpointed))
+    if not (out / "heatmap.png").exists():
+        figures()  # a run that needed no chunk (resumed when already complete)
+    return dict(iteration=iteration, env_steps=iteration * per_iteration, wall_time=wall(),
+                final=rows[-1], repertoire=str(out / REPERTOIRE_FILE))
+
+
+__all__ = ["run_evolution", "load_seed_policies", "read_run_config", "EvolveProgress",
+           "CheckpointError", "RepertoireError"]

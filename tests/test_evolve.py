@@ -1,0 +1,208 @@
+"""The QD loop at a tiny size: emitters do what the thesis says, seeding, determinism,
+kill-and-resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from conftest import TINY_NET
+from qd_core.emitters import EmitterConfig, QmixPGEmitter, ga_variation
+from qd_core.evolve import EvolveConfig, initial_population, make_evolution
+from qd_core.grid import cell_index
+from qd_core.repertoire import load_repertoire
+from qd_core.run import run_evolution
+from qmix_rl.loss import qmix_loss, target_agent_q_values
+from qmix_rl.replay import add, init_buffer, sample
+
+CFG = EvolveConfig(
+    num_envs=2, random_init=3, network=TINY_NET, chunk_iterations=2, checkpoint_every=2,
+    total_steps=4 * 2 * 100 * 6,  # 6 iterations of batch 4 x 2 envs x 100 steps
+    emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
+                          minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3),
+)
+# The same search through the CLI (the kill-and-resume test runs it in a subprocess).
+CLI_ARGS = [
+    "--num-envs", "2", "--random-init", "3", "--hidden-size", "32", "--mixer-embed-dim", "8",
+    "--mixer-hypernet-hidden", "16", "--chunk-iterations", "2", "--checkpoint-every", "2",
+    "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
+    "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
+]
+
+
+def copy(tree):
+    # run_iterations donates its state; tests that reuse a state hand it a copy.
+    return jax.tree.map(jnp.copy, tree)
+
+
+@pytest.fixture(scope="module")
+def evolution():
+    return make_evolution(CFG)
+
+
+@pytest.fixture(scope="module")
+def started(evolution, tiny_nets):
+    seed = tiny_nets.init(jax.random.PRNGKey(42))
+    population = initial_population(tiny_nets, CFG.random_init, [seed], jax.random.PRNGKey(1))
+    k_init = jax.random.PRNGKey(0)
+    return seed, population, k_init, evolution.init(population, k_init)
+
+
+def test_seed_policy_enters_the_initial_repertoire(started, evolution):
+    seed, population, k_init, (repertoire, _, _) = started
+    # MAPElites.init scores the population with the second half of its key split.
+    fit, desc, _ = evolution.score(population, jax.random.split(k_init)[1])
+    fit, cells = np.asarray(fit), np.asarray(cell_index(desc))
+    seed_cell = cells[-1]  # seeds come after the random genotypes
+    assert np.asarray(repertoire.fitnesses)[seed_cell] == pytest.approx(
+        fit[cells == seed_cell].max())
+    if fit[-1] >= fit[cells == seed_cell].max():  # no random team beat it in its cell
+        stored = jax.tree.map(lambda x: np.asarray(x)[seed_cell], repertoire.genotypes)
+        for a, b in zip(jax.tree.leaves(stored), jax.tree.leaves(seed)):
+            np.testing.assert_array_equal(a, np.asarray(b))
+    assert np.isfinite(np.asarray(repertoire.fitnesses)).sum() == len(set(cells.tolist()))
+
+
+def test_pg_emitter_lowers_the_qmix_loss_against_its_parent(started, tiny_nets, tiny_trained):
+    seed = started[0]
+    # Tiny random teams score almost no reward, so their TD errors are ~0. The segments of
+    # the pretraining buffer (epsilon-greedy play, same layout) that hold some reward give
+    # the emitter a real signal.
+    data = jax.device_get(tiny_trained.buffer.data)
+    rewarded = np.flatnonzero(data.reward.sum(axis=1) > 0)
+    assert len(rewarded) >= 2
+    segments = jax.tree.map(lambda x: x[rewarded], data)
+    buffer = add(init_buffer(jax.tree.map(lambda x: x[0], segments), 16), segments)
+    cfg = CFG.emitter
+    emitter = QmixPGEmitter(cfg, tiny_nets, CFG.loss, jax.tree.map(lambda x: x[0], buffer.data))
+    key = jax.random.PRNGKey(3)
+    child = jax.jit(emitter.improve)(seed, buffer, key)
+    # The first of the minibatches the emitter drew with this key.
+    batch = jax.tree.map(lambda x: x[0], sample(buffer, key, (cfg.gradient_steps,
+                                                                 cfg.minibatch_episodes)))
+    tq = target_agent_q_values(tiny_nets, seed.agent, jax.tree.map(lambda x: x[None], batch))[0]
+    before = qmix_loss(seed, seed.mixer, tq, batch, tiny_nets, CFG.loss)
+    after = qmix_loss(child, seed.mixer, tq, batch, tiny_nets, CFG.loss)
+    assert float(after) < float(before)
+    # offspring = tau * trained + (1 - tau) * parent, and Adam moves a weight by about the
+    # learning rate per step: so no weight moves more than tau * steps * lr (with slack).
+    step = max(float(jnp.max(jnp.abs(a - b)))
+               for a, b in zip(jax.tree.leaves(child), jax.tree.leaves(seed)))
+    assert 0 < step <= 1.5 * cfg.tau * cfg.gradient_steps * cfg.learning_rate
+
+
+def test_iso_line_offspring_differ_by_the_expected_scale():
+    cfg = EmitterConfig()
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    x1 = jax.random.normal(k1, (8, 20_000))
+    x2 = x1 + jax.random.normal(k2, (8, 20_000))
+    child = ga_variation(cfg)(x1, x2, k3)
+    diff, d = np.asarray(child - x1), np.asarray(x2 - x1)
+    # Split each offspring's change into the part along (x2 - x1) and the rest.
+    along = (diff * d).sum(1) / (d * d).sum(1)
+    residual = diff - along[:, None] * d
+    assert np.allclose(residual.std(1), cfg.iso_sigma, rtol=0.05)
+    assert 0.2 * cfg.line_sigma < np.abs(along).mean() < 3 * cfg.line_sigma
+    same = ga_variation(cfg)(x1, x1, k3)  # identical parents: iso noise only
+    assert np.allclose(np.asarray(same - x1).std(1), cfg.iso_sigma, rtol=0.05)
+
+
+def test_iterations_are_deterministic_and_only_improve_cells(started, evolution):
+    _, _, _, (repertoire, emitter_state, _) = started
+    runs = [evolution.run_iterations(copy(repertoire), copy(emitter_state),
+                                     jax.random.PRNGKey(7), 2) for _ in range(2)]
+    (a, _, ka, ma), (b, _, kb, mb) = runs
+    for x, y in zip(jax.tree.leaves((a, ka, ma)), jax.tree.leaves((b, kb, mb))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    before, after = np.asarray(repertoire.fitnesses), np.asarray(a.fitnesses)
+    assert np.all(after[np.isfinite(before)] >= before[np.isfinite(before)])
+    assert np.asarray(ma["coverage"]).shape == (CFG.chunk_iterations,)
+    assert float(ma["coverage"][1]) == np.isfinite(after).mean() * 100
+    # A different key gives a different search.
+    c, *_ = evolution.run_iterations(copy(repertoire), copy(emitter_state),
+                                     jax.random.PRNGKey(8), 2)
+    assert not all(np.array_equal(np.asarray(x), np.asarray(y))
+                   for x, y in zip(jax.tree.leaves(a.genotypes), jax.tree.leaves(c.genotypes)))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("uninterrupted")
+    summary = run_evolution(CFG, out)
+    return out, summary
+
+
+def test_a_run_writes_its_files(uninterrupted):
+    out, summary = uninterrupted
+    lines = (out / "metrics.csv").read_text().splitlines()
+    assert lines[0] == "iteration,env_steps,coverage,max_fitness,qd_score,wall_time"
+    assert len(lines) == 1 + 1 + 6  # header, the initial repertoire, 6 iterations
+    assert lines[-1].startswith("6,4800,")
+    for name in ("heatmap.png", "curves.png", "config.json", "run_state.safetensors"):
+        assert (out / name).stat().st_size > 0
+    rep = load_repertoire(out)
+    assert rep.filled.sum() == round(summary["final"]["coverage"])
+    best = rep.cells()[0]
+    assert rep.fitness[best] == pytest.approx(summary["final"]["max_fitness"])
+    assert int(cell_index(jnp.asarray(rep.descriptor[best]))) == best
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "qd_cli.main", "evolve", *CLI_ARGS, *args]
+
+
+def test_a_killed_and_resumed_run_ends_like_an_uninterrupted_one(uninterrupted, tmp_path):
+    reference, _ = uninterrupted
+    out = tmp_path / "killed"
+    steps = str(CFG.total_steps)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_cli("--total-steps", steps, "--out", str(out)), env=env,
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    killed_at = None
+    for line in proc.stderr:
+        # Kill right after the second checkpoint, mid-run, without any chance to clean up.
+        if "(checkpoint saved)" in line and line.startswith("iteration 4/"):
+            proc.send_signal(signal.SIGKILL)
+            killed_at = line
+            break
+    proc.wait(timeout=60)
+    assert killed_at is not None and proc.returncode == -signal.SIGKILL
+    resumed = subprocess.run(
+        [sys.executable, "-m", "qd_cli.main", "evolve", "--resume", str(out)],
+        env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "iteration 6/6" in resumed.stderr
+    want, got = (load_file(str(d / "repertoire.safetensors")) for d in (reference, out))
+    assert want.keys() == got.keys()
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    strip = lambda d: [line.rsplit(",", 1)[0] for line in (d / "metrics.csv").read_text().splitlines()]
+    assert strip(out) == strip(reference)
+
+
+def test_resuming_a_complete_run_changes_nothing(uninterrupted, tmp_path):
+    out, summary = uninterrupted
+    before = (out / "repertoire.safetensors").read_bytes()
+    again = run_evolution(CFG, out, resume=True)
+    assert again["iteration"] == summary["iteration"]
+    assert (out / "repertoire.safetensors").read_bytes() == before
+
+
+def test_another_seed_gives_another_repertoire(uninterrupted, tmp_path):
+    reference, _ = uninterrupted
+    other = tmp_path / "seed1"
+    other.mkdir()
+    run_evolution(replace(CFG, seed=1), other)
+    a, b = (load_file(str(d / "repertoire.safetensors")) for d in (reference, other))
+    assert not np.array_equal(a["fitness"], b["fitness"])
