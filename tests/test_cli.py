@@ -46,3 +46,41 @@ def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
 def test_help_shows_an_example():
     result = runner.invoke(app, ["pretrain", "--help"])
     assert result.exit_code == 0 and "Example: qd pretrain" in result.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--seed-policy", "nowhere.safetensors"], "does not exist"),
+        (["--seed-policy", "builtin:3m"], "no bundled policy"),
+        (["--scenario", "3s5z", "--seed-policy", "builtin:2s3z"], "trained on scenario '2s3z'"),
+        (["--seed-policy", "builtin:2s3z", "--hidden-size", "32"], "fixes the network sizes"),
+        (["--num-envs", "0"], "num_envs must be a positive integer"),
+        (["--batch-size", "2", "--pg-offspring", "3"], "--batch-size (2) must be at least"),
+        (["--random-init", "0"], "initial population is empty"),
+        (["--total-steps", "100"], "less than one iteration"),
+    ],
+)
+def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_path):
+    result = runner.invoke(app, ["evolve", *args, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_evolve_refuses_an_unwritable_out_and_a_bad_resume(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = runner.invoke(app, ["evolve", "--out", str(blocker / "run")])
+    assert result.exit_code == 2 and "cannot create output directory" in result.output
+    result = runner.invoke(app, ["evolve", "--resume", str(tmp_path)])
+    assert result.exit_code == 2 and "not an evolve run directory" in result.output
+    result = runner.invoke(app, ["evolve", "--resume", str(tmp_path), "--num-envs", "4"])
+    assert result.exit_code == 2 and "--num-envs cannot be changed on --resume" in result.output
+
+
+def test_export_elite_of_a_missing_run_is_a_clean_error(tmp_path):
+    result = runner.invoke(app, ["export-elite", str(tmp_path), "--out", str(tmp_path / "e.st")])
+    assert result.exit_code == 2
+    assert "does not exist" in result.output and "Traceback" not in result.output

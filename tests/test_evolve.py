@@ -206,3 +206,36 @@ def test_another_seed_gives_another_repertoire(uninterrupted, tmp_path):
     run_evolution(replace(CFG, seed=1), other)
     a, b = (load_file(str(d / "repertoire.safetensors")) for d in (reference, other))
     assert not np.array_equal(a["fitness"], b["fitness"])
+
+
+def test_export_elite_gives_a_policy_the_loader_accepts(uninterrupted, tmp_path):
+    from typer.testing import CliRunner
+
+    from qd_cli.main import app
+    from qmix_rl import load_policy
+
+    run, _ = uninterrupted
+    rep = load_repertoire(run)
+    best = int(rep.cells()[0])
+    out = tmp_path / "elite.safetensors"
+    result = CliRunner().invoke(app, ["export-elite", str(run), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert f"cell {best}" in result.output
+    policy = load_policy(out)
+    for a, b in zip(jax.tree.leaves(policy.params), jax.tree.leaves(rep.elite(best))):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    again = CliRunner().invoke(app, ["export-elite", str(run), "--out", str(out)])
+    assert again.exit_code == 2 and "already exists" in again.output
+    empty = int(np.flatnonzero(~rep.filled)[0])
+    result = CliRunner().invoke(app, ["export-elite", str(run), "--cell", str(empty),
+                                      "--out", str(tmp_path / "e2.safetensors")])
+    assert result.exit_code == 2 and f"cell {empty} is empty" in result.output
+
+
+def test_a_damaged_repertoire_is_a_clear_error(tmp_path):
+    from qd_core.repertoire import RepertoireError
+
+    bad = tmp_path / "repertoire.safetensors"
+    bad.write_bytes(b"\x00" * 64)
+    with pytest.raises(RepertoireError, match="not a readable repertoire"):
+        load_repertoire(tmp_path)

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from click.core import ParameterSource
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import CliError, console, parse_count, prepare_out_dir
@@ -19,6 +18,12 @@ _FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_s
                     "mixer_embed_dim", "mixer_hypernet_hidden",
                     "gradient_steps", "minibatch_episodes", "buffer_episodes", "learning_rate",
                     "checkpoint_every", "chunk_iterations", "out", "overwrite")
+
+
+def _on_command_line(ctx: typer.Context, name: str) -> bool:
+    # By name: Typer ships its own copy of click, whose ParameterSource is another enum.
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
 
 
 def evolve(
@@ -72,7 +77,7 @@ def evolve(
         steps = parse_count(total_steps, "--total-steps")
         if resume is not None:
             given = [n for n in _FIXED_ON_RESUME
-                     if ctx.get_parameter_source(n) == ParameterSource.COMMANDLINE]
+                     if _on_command_line(ctx, n)]
             if given:
                 names = ", ".join("--" + n.replace("_", "-") for n in given)
                 raise CliError(f"{names} cannot be changed on --resume: the run's own "
@@ -81,7 +86,7 @@ def evolve(
             cfg, run_config = read_run_config(out)
             if not (out / RUN_STATE_FILE).is_file():
                 raise CliError(f"{out} has no {RUN_STATE_FILE} to resume from")
-            if ctx.get_parameter_source("total_steps") == ParameterSource.COMMANDLINE:
+            if _on_command_line(ctx, "total_steps"):
                 cfg = replace(cfg, total_steps=steps)
             seed_refs = run_config.get("seed_policies", [])
         else:
