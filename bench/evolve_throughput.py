@@ -56,6 +56,7 @@ def main() -> None:
     repertoire, emitter_state, key, m = jax.block_until_ready(
         ev.run_iterations(repertoire, emitter_state, key, a.iterations))
     per_iteration = (time.perf_counter() - t0) / a.iterations
+    rss_loop = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # the loop alone
 
     # Where the time goes: the PG offspring alone, and scoring the whole batch alone.
     pg_state = emitter_state.emitter_states[0]
@@ -93,7 +94,8 @@ def main() -> None:
     print(f"  scoring {cfg.emitter.batch_size} x {a.num_envs} episodes: {t_score:.2f} s")
     print(f"  rest (GA, buffer insert, repertoire): {max(per_iteration - t_pg - t_score, 0):.2f} s")
     print(f"coverage after {a.iterations + 1} iterations: {float(m['coverage'][-1]):.0f}%")
-    print(f"peak resident memory: {rss:.2f} GiB")
+    print(f"peak resident memory: {rss_loop:.2f} GiB after the loop, {rss:.2f} GiB at the end "
+          f"(the breakdown compiles and runs extra copies)")
 
 
 if __name__ == "__main__":
