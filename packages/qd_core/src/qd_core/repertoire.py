@@ -16,6 +16,8 @@ template, so a file from another config is refused rather than half-used.
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -25,6 +27,7 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
+from safetensors.numpy import save_file as st_save_file
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
@@ -163,9 +166,25 @@ def _flat_with_names(tree: Any) -> dict[str, np.ndarray]:
 
 
 def save_run_state(path: Path, state: Any, info: dict) -> None:
+    """Write atomically, streaming the arrays to a temporary file: the replay buffer is
+    gigabytes at the thesis size, and building the file in memory first would double it."""
     meta = {"format": RUN_STATE_FORMAT, "format_version": str(FORMAT_VERSION),
             "package_version": __version__, "info": json.dumps(info)}
-    atomic_write_bytes(Path(path), st_save(_flat_with_names(state), metadata=meta))
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        st_save_file(_flat_with_names(state), tmp, metadata=meta)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:
