@@ -209,4 +209,4 @@ def export_elite(
     except OSError as e:
         raise CliError(f"cannot write {out}: {e.strerror}") from None
     console.print(f"cell {cell} (fitness {repertoire.fitness[cell]:.3f}, descriptor "
-                  f"{repertoire.descriptor[cell].round(3).tolist()}) written to {path}")
+                  f"{[round(float(x), 3) for x in repertoire.descriptor[cell]]}) written to {path}")
