@@ -69,8 +69,6 @@ def main() -> None:
         out = emit(repertoire, pg_state, jax.random.fold_in(key, i))
     jax.block_until_ready(out)
     t_pg = (time.perf_counter() - t0) / 3
-    flops = emit.lower(repertoire, pg_state, key).compile().cost_analysis()
-    flops = flops.get("flops", float("nan")) if isinstance(flops, dict) else float("nan")
 
     batch = jax.tree.map(lambda x: x[: cfg.emitter.batch_size], repertoire.genotypes)
     jax.block_until_ready(ev.score(batch, key))
@@ -89,8 +87,8 @@ def main() -> None:
           f"(compile + 1 iteration): {t_first:.1f} s")
     print(f"per iteration: {per_iteration:.2f} s  ->  {steps / per_iteration:,.0f} env steps/s "
           f"({steps:,} env steps per iteration, SPEC's count)")
-    print(f"  PG offspring ({a.pg_offspring} x {a.gradient_steps} gradient steps): {t_pg:.2f} s"
-          + (f", {flops / t_pg / 1e9:.0f} GFLOP/s" if flops == flops else ""))
+    # (No GFLOP/s here: XLA's cost analysis counts a loop body once, which would understate it.)
+    print(f"  PG offspring ({a.pg_offspring} x {a.gradient_steps} gradient steps): {t_pg:.2f} s")
     print(f"  scoring {cfg.emitter.batch_size} x {a.num_envs} episodes: {t_score:.2f} s")
     print(f"  rest (GA, buffer insert, repertoire): {max(per_iteration - t_pg - t_score, 0):.2f} s")
     print(f"coverage after {a.iterations + 1} iterations: {float(m['coverage'][-1]):.0f}%")
