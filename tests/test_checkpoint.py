@@ -6,8 +6,6 @@ import pytest
 
 from conftest import TINY_NET, tiny_config
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, params_to_tensors, save_policy
-from qmix_rl.env import TeamEnv
-from qmix_rl.networks import TeamNetworks
 from qmix_rl.policy import load_policy
 from qmix_rl.pretrain import POLICY_FILE, run_pretraining
 

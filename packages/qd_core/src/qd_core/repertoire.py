@@ -16,8 +16,6 @@ template, so a file from another config is refused rather than half-used.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -31,7 +29,7 @@ from safetensors.numpy import save_file as st_save_file
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    atomic_write_bytes, params_to_tensors, save_policy, tensors_to_params,
+    atomic_write, atomic_write_bytes, params_to_tensors, save_policy, tensors_to_params,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
@@ -170,21 +168,8 @@ def save_run_state(path: Path, state: Any, info: dict) -> None:
     gigabytes at the thesis size, and building the file in memory first would double it."""
     meta = {"format": RUN_STATE_FORMAT, "format_version": str(FORMAT_VERSION),
             "package_version": __version__, "info": json.dumps(info)}
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        st_save_file(_flat_with_names(state), tmp, metadata=meta)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    tensors = _flat_with_names(state)
+    atomic_write(Path(path), lambda tmp: st_save_file(tensors, tmp, metadata=meta))
 
 
 def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:

@@ -14,8 +14,6 @@ killed and resumed run ends with the same repertoire as an uninterrupted one.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import time
 from dataclasses import dataclass
@@ -31,7 +29,9 @@ from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, save_repertoire,
     save_run_state,
 )
-from qmix_rl.checkpoint import CheckpointError, atomic_write_text, load_policy_checkpoint
+from qmix_rl.checkpoint import (
+    CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint,
+)
 from qmix_rl.config import NetworkConfig
 from qmix_rl.networks import TeamParams
 
@@ -78,11 +78,7 @@ def read_run_config(run_dir: Path) -> tuple[EvolveConfig, dict]:
 
 
 def write_metrics(out: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS)
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(out / "metrics.csv", buf.getvalue())
+    atomic_write_csv(out / "metrics.csv", METRICS_COLUMNS, rows)
 
 
 def run_evolution(

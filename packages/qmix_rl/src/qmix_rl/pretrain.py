@@ -9,7 +9,6 @@ Files in the run directory (all written atomically):
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -21,7 +20,9 @@ from typing import Callable, Optional
 import jax
 import numpy as np
 
-from qmix_rl.checkpoint import atomic_write_bytes, atomic_write_text, save_policy
+from qmix_rl.checkpoint import (
+    atomic_write_bytes, atomic_write_csv, atomic_write_text, save_policy,
+)
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
@@ -46,11 +47,7 @@ class Progress:
 
 
 def write_learning_curve(out: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=CURVE_COLUMNS)
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(out / "learning_curve.csv", buf.getvalue())
+    atomic_write_csv(out / "learning_curve.csv", CURVE_COLUMNS, rows)
 
 
 def plot_learning_curve(out: Path, rows: list[dict], title: str) -> None:
