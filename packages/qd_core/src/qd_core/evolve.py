@@ -180,14 +180,16 @@ def _make_evolution(cfg: EvolveConfig) -> Evolution:
 def initial_population(nets: TeamNetworks, random_init: int, seeds: Sequence[TeamParams],
                        key) -> TeamParams:
     """`random_init` fresh genotypes followed by the seed policies, stacked."""
-    members = list(seeds)
+    parts = []
     if random_init:
         # lax.map, not vmap: jaxlib 0.10's batched QR (the orthogonal initialiser under vmap)
         # splits its batch over XLA's intra-op pool from inside that pool and deadlocks
         # about every other run on a 2-core CPU. One QR at a time never does.
-        random = jax.jit(lambda ks: jax.lax.map(nets.init, ks))(jax.random.split(key, random_init))
-        members = [jax.tree.map(lambda x: x[i], random) for i in range(random_init)] + members
-    if not members:
+        parts.append(jax.jit(lambda ks: jax.lax.map(nets.init, ks))(
+            jax.random.split(key, random_init)))
+    if seeds:
+        parts.append(stack_genotypes(
+            [jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), s) for s in seeds]))
+    if not parts:
         raise ValueError("the initial population is empty: give random_init > 0 or a seed policy")
-    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
-                        *members)
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
