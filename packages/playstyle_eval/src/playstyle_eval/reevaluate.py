@@ -1,0 +1,163 @@
+"""Re-evaluation: every chosen elite plays the same fresh envs, all elites in one compiled
+call, and gets its fitness again, a win rate with a 95 % interval and its playstyle tags.
+
+The elites are mapped with `lax.map(..., batch_size=...)`: each batch of elites is vmapped
+through the shared greedy rollout and tagged at once, so only one batch's unit traces
+(T x envs x units) are alive at a time, whatever the number of elites.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from playstyle_eval.tags import (
+    TAG_NAMES, TagThresholds, UnitTable, tag_episodes, tags_from_rates,
+)
+from qd_core.repertoire import Repertoire, RepertoireError
+from qd_core.scoring import fitness_from_stats
+from qmix_rl.checkpoint import atomic_write_csv
+from qmix_rl.config import NetworkConfig
+from qmix_rl.env import TeamEnv, TeamSpec
+from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.rollout import Record, greedy_rollout
+
+REEVALUATION_FILE = "reevaluation.csv"
+# Re-evaluation keys are folded away from the evolve stream so its envs are fresh.
+REEVALUATION_STREAM = 0x5EE
+
+
+class NoEliteError(RepertoireError):
+    """No elite passes the selection (threshold too high, empty repertoire)."""
+
+
+def select_elites(rep: Repertoire, threshold: Optional[float] = 2.0,
+                  top: Optional[int] = None, cells: Optional[Sequence[int]] = None) -> list[int]:
+    """Cells to re-evaluate, best first: explicit `cells`, else the `top` K, else every
+    elite with fitness above `threshold`."""
+    ranked = [int(c) for c in rep.cells()]
+    if not ranked:
+        raise NoEliteError(f"the repertoire {rep.path} has no elites at all")
+    if cells is not None:
+        for c in cells:
+            rep.elite(c)  # clear error for an empty or out-of-grid cell
+        return [int(c) for c in cells]
+    if top is not None:
+        if top < 1:
+            raise ValueError(f"--top must be >= 1, got {top}")
+        return ranked[:top]
+    chosen = [c for c in ranked if rep.fitness[c] > threshold]
+    if not chosen:
+        best = rep.fitness[ranked[0]]
+        raise NoEliteError(
+            f"no elite has fitness above {threshold:g} (best is {best:.3f} in cell {ranked[0]}); "
+            f"lower --threshold or use --top K"
+        )
+    return chosen
+
+
+@dataclass(frozen=True)
+class ReevaluationConfig:
+    num_envs: int = 512
+    seed: int = 0
+    elite_batch: int = 8  # elites per vmapped batch: bounds the memory of the unit traces
+
+    def validate(self) -> "ReevaluationConfig":
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if self.elite_batch < 1:
+            raise ValueError(f"elite_batch must be >= 1, got {self.elite_batch}")
+        return self
+
+
+def reevaluation_key(seed: int) -> jax.Array:
+    return jax.random.fold_in(jax.random.PRNGKey(seed), REEVALUATION_STREAM)
+
+
+@lru_cache(maxsize=8)
+def make_reevaluator(spec: TeamSpec, network: NetworkConfig, num_envs: int, elite_batch: int,
+                     thresholds: TagThresholds):
+    """A jitted fn(stacked params, key) -> (stats with (K, E) leaves, (K, tags, E) fired).
+    Cached on the (hashable) sizes, so re-evaluating again in one process compiles once."""
+    team_env = TeamEnv(spec.scenario)
+    nets = TeamNetworks(team_env.spec, network)
+    table = UnitTable.from_env(team_env.env)
+    n_allies = team_env.spec.num_agents
+
+    def one(params: TeamParams, key):
+        result = greedy_rollout(team_env, nets, params, key, num_envs, Record(units=True))
+        return result.stats, tag_episodes(result.units, table, thresholds, n_allies)
+
+    @jax.jit
+    def evaluate(stacked: TeamParams, key):
+        # Every elite plays the same keys, so differences are the policies'.
+        return jax.lax.map(lambda p: one(p, key), stacked, batch_size=elite_batch)
+
+    return evaluate
+
+
+def wilson_interval(wins: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a win rate; sane at 0 % and 100 % unlike the normal one."""
+    if n == 0:
+        return 0.0, 1.0
+    p = wins / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = ReevaluationConfig(),
+               thresholds: TagThresholds = TagThresholds()) -> pd.DataFrame:
+    """One row per elite: stored and re-evaluated scores, win rate with its 95 % interval,
+    and per tag the share of episodes in which it fired."""
+    cfg.validate()
+    evaluate = make_reevaluator(rep.spec, rep.network, cfg.num_envs, cfg.elite_batch, thresholds)
+    stacked = jax.tree.map(lambda x: jnp.asarray(x[np.asarray(cells)]), rep.genotypes)
+    stats, fired = jax.device_get(evaluate(stacked, reevaluation_key(cfg.seed)))
+    fitness = np.asarray(fitness_from_stats(stats, rep.spec.num_agents))
+    rates = np.asarray(fired).mean(axis=-1)  # (K, tags)
+    rows = []
+    for i, cell in enumerate(cells):
+        wins = int(np.sum(stats.won[i]))
+        low, high = wilson_interval(wins, cfg.num_envs)
+        row = {
+            "cell": int(cell),
+            "movement_share": float(rep.descriptor[cell, 0]),
+            "ally_spread": float(rep.descriptor[cell, 1]),
+            "stored_fitness": float(rep.fitness[cell]),
+            "fitness": float(fitness[i]),
+            "win_rate": wins / cfg.num_envs,
+            "win_rate_low": low,
+            "win_rate_high": high,
+            "mean_return": float(np.mean(stats.episode_return[i])),
+            "mean_allies_alive": float(np.mean(stats.allies_alive[i])),
+            "episodes": cfg.num_envs,
+            "tags": "; ".join(tags_from_rates(rates[i], thresholds)),
+        }
+        row.update({f"tag_{name}": float(rates[i, j]) for j, name in enumerate(TAG_NAMES)})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_reevaluation(table: pd.DataFrame, path: Path) -> Path:
+    atomic_write_csv(Path(path), list(table.columns), table.to_dict("records"))
+    return Path(path)
+
+
+def read_reevaluation(path: Path) -> pd.DataFrame:
+    """The CSV `reevaluate` wrote, with empty tag lists as empty strings."""
+    table = pd.read_csv(path, keep_default_na=False)
+    missing = {"cell", "fitness", "win_rate", "tags"} - set(table.columns)
+    if missing:
+        raise RepertoireError(f"{str(path)!r} is not a re-evaluation table (missing "
+                              f"{', '.join(sorted(missing))})")
+    return table
