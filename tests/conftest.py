@@ -45,3 +45,50 @@ def tiny_trained(tiny_pretrainer):
     ts = tiny_pretrainer.init(jax.random.PRNGKey(0))
     ts, _ = tiny_pretrainer.run_updates(ts, 4)
     return ts
+
+
+class _GridOf:
+    """The fields of a QDax repertoire that `save_repertoire` reads."""
+
+    def __init__(self, genotypes, fitnesses, descriptors, centroids):
+        self.genotypes, self.fitnesses = genotypes, fitnesses
+        self.descriptors, self.centroids = descriptors, centroids
+
+
+# cell -> (how the elite is made, stored fitness): the bundled policy, a perturbed copy
+# of it and an untrained team.
+SYNTHETIC_ELITES = {32: ("builtin", 2.6), 5: ("perturbed", 2.2), 77: ("random", 1.0)}
+
+
+@pytest.fixture(scope="session")
+def builtin_run(tmp_path_factory):
+    """A run directory holding a repertoire at the bundled policy's network size, so that
+    re-evaluation, rendering and tags see a team that really wins."""
+    import numpy as np
+
+    from qd_core.grid import grid_centroids
+    from qd_core.repertoire import REPERTOIRE_FILE, save_repertoire
+    from qmix_rl.checkpoint import load_policy_checkpoint
+
+    ck = load_policy_checkpoint("builtin:2s3z")
+    nets = TeamNetworks(ck.spec, ck.network)
+    made = {
+        "builtin": ck.params,
+        "perturbed": jax.tree.map(
+            lambda x: x + 0.005 * np.random.default_rng(0).standard_normal(x.shape).astype(x.dtype),
+            ck.params),
+        "random": nets.init(jax.random.PRNGKey(3)),
+    }
+    cells = 100
+    genotypes = jax.tree.map(lambda x: np.zeros((cells, *x.shape), np.float32), ck.params)
+    fitness = np.full(cells, -np.inf, np.float32)
+    centroids = np.asarray(grid_centroids(), np.float32)
+    descriptors = np.zeros((cells, 2), np.float32)
+    for cell, (kind, fit) in SYNTHETIC_ELITES.items():
+        for stored, leaf in zip(jax.tree.leaves(genotypes), jax.tree.leaves(made[kind])):
+            stored[cell] = np.asarray(leaf)
+        fitness[cell], descriptors[cell] = fit, centroids[cell]
+    out = tmp_path_factory.mktemp("builtin_run")
+    save_repertoire(out / REPERTOIRE_FILE, _GridOf(genotypes, fitness, descriptors, centroids),
+                    ck.spec, ck.network, {"synthetic": True})
+    return out

@@ -10,6 +10,7 @@ import pytest
 
 from playstyle_eval.tags import (
     RULES, TagConfigError, TagThresholds, UnitTable, load_tag_thresholds, tags_from_rates,
+    describe_tags,
     EpisodeTrace,
 )
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
@@ -174,6 +175,8 @@ def test_tags_from_rates_uses_the_episode_share():
     rates[list(RULES).index("focus_fire")] = 0.6
     assert tags_from_rates(rates, TH) == ["Focus fire"]
     assert tags_from_rates(rates, TagThresholds(min_episode_share=0.7)) == []
+    rates[0] = 0.9
+    assert describe_tags(rates, TH) == "Full aggression 90%; Focus fire 60%"
 
 
 def test_threshold_file(tmp_path):
@@ -193,3 +196,15 @@ def test_threshold_file(tmp_path):
         load_tag_thresholds(path)
     with pytest.raises(TagConfigError, match="does not exist"):
         load_tag_thresholds(tmp_path / "nope.toml")
+
+
+def test_retreat_is_the_units_own_movement():
+    # Low-health stalker 0 stands still while its nearest enemy dies: the next enemy is
+    # farther away, but the unit did not retreat.
+    ep = Episode()
+    ep.pos[:, 0, 0] = 20.0
+    ep.health[:, 0] = 40.0
+    ep.pos[:, A + 1:, 0] = 28.0  # the other enemies stand 4 farther back
+    ep.alive[6:, A + 0] = False
+    ep.attack(0, 1, slice(8, 12))
+    assert not fires("retreat_reengage", ep)

@@ -9,6 +9,7 @@ import typer
 from qd_cli.common import CliError, fail
 from qd_cli.evolve_cmd import evolve, export_elite
 from qd_cli.pretrain_cmd import pretrain
+from qd_cli.reevaluate_cmd import reevaluate
 
 app = typer.Typer(
     help="Find many different and strong SMAX team policies (QMIX + MAP-Elites).",
@@ -26,6 +27,7 @@ def _root() -> None:
 app.command()(pretrain)
 app.command()(evolve)
 app.command("export-elite")(export_elite)
+app.command()(reevaluate)
 
 
 # Typer runs commands inside its own exception handling; CliError must become a clean

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from playstyle_eval.tags import (
-    TAG_NAMES, TagThresholds, UnitTable, tag_episodes, tags_from_rates,
+    TAG_NAMES, TagThresholds, UnitTable, describe_tags, tag_episodes,
 )
 from qd_core.repertoire import Repertoire, RepertoireError
 from qd_core.scoring import fitness_from_stats
@@ -141,7 +141,7 @@ def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = 
             "mean_return": float(np.mean(stats.episode_return[i])),
             "mean_allies_alive": float(np.mean(stats.allies_alive[i])),
             "episodes": cfg.num_envs,
-            "tags": "; ".join(tags_from_rates(rates[i], thresholds)),
+            "tags": describe_tags(rates[i], thresholds),
         }
         row.update({f"tag_{name}": float(rates[i, j]) for j, name in enumerate(TAG_NAMES)})
         rows.append(row)

@@ -27,9 +27,9 @@ or attacked):
   least `tank_min_damage_share` of the damage the team takes in that window.
 - focus_fire: on steps where at least two allies attack, the share of attackers aiming at
   the most-targeted enemy averages >= `focus_min_share`, over >= `focus_min_steps` steps.
-- retreat_reengage: an ally below `retreat_low_health` of its maximum health moves at
-  least `retreat_distance` away from the nearest enemy (from the closest it came while
-  low) and afterwards attacks again.
+- retreat_reengage: an ally below `retreat_low_health` of its maximum health moves itself
+  at least `retreat_distance` away from its nearest enemy (net of moving back towards it,
+  while low) and afterwards attacks again.
 """
 
 from __future__ import annotations
@@ -274,24 +274,33 @@ def focus_fire(ep, table, th, n_allies):
 def retreat_reengage(ep, table, th, n_allies):
     alive, _, attacking = _acting(ep, n_allies)
     max_health = table.max_health[ep.unit_types[:n_allies]]
-    low = alive & (ep.health[:, :n_allies] / max_health < th.retreat_low_health)
+    pos = ep.positions[:, :n_allies]
     enemy_alive = ep.alive[:, n_allies:]
-    gap = ep.positions[:, :n_allies, None] - ep.positions[:, None, n_allies:]
+    gap = pos[:, :, None] - ep.positions[:, None, n_allies:]  # (T, A, enemies, 2)
     dist = jnp.where(enemy_alive[:, None], jnp.linalg.norm(gap, axis=-1), jnp.inf)
-    nearest = jnp.min(dist, axis=-1)  # (T, A); inf once every enemy is dead
-    low = low & jnp.isfinite(nearest)
+    nearest = jnp.argmin(dist, axis=-1)
+    # Distance the unit itself moves away from its nearest enemy in each step. Measured on
+    # the unit's own displacement, so the nearest enemy dying (the next one being farther)
+    # is not mistaken for a retreat.
+    away_dir = jnp.take_along_axis(gap, nearest[..., None, None], axis=2)[:, :, 0]
+    away_dir = away_dir / jnp.maximum(jnp.linalg.norm(away_dir, axis=-1, keepdims=True), 1e-6)
+    step = jnp.concatenate([pos[1:] - pos[:-1], jnp.zeros_like(pos[:1])])
+    away = jnp.sum(step * away_dir, axis=-1)
+    low = (alive & jnp.any(enemy_alive, axis=-1)[:, None]
+           & (ep.health[:, :n_allies] / max_health < th.retreat_low_health))
 
-    def step(carry, x):
-        closest, retreated, reengaged = carry
-        is_low, d, attacks = x
-        closest = jnp.where(is_low, jnp.minimum(closest, d), closest)
-        retreated = retreated | (is_low & (d - closest >= th.retreat_distance))
-        # The attack must come after the retreat, hence the carry from earlier steps.
-        reengaged = reengaged | (carry[1] & attacks)
-        return (closest, retreated, reengaged), None
+    def scan_step(carry, x):
+        backed_off, retreated, reengaged = carry
+        is_low, moved_away, attacks = x
+        # Moving back towards the enemy cancels earlier backing off; never below zero.
+        backed_off = jnp.where(is_low, jnp.maximum(backed_off + moved_away, 0.0), 0.0)
+        # The attack must come after the retreat, hence the retreat flag of earlier steps.
+        reengaged = reengaged | (retreated & attacks)
+        retreated = retreated | (backed_off >= th.retreat_distance)
+        return (backed_off, retreated, reengaged), None
 
-    init = (jnp.full((n_allies,), jnp.inf), jnp.zeros(n_allies, bool), jnp.zeros(n_allies, bool))
-    (_, _, reengaged), _ = jax.lax.scan(step, init, (low, nearest, attacking))
+    init = (jnp.zeros(n_allies), jnp.zeros(n_allies, bool), jnp.zeros(n_allies, bool))
+    (_, _, reengaged), _ = jax.lax.scan(scan_step, init, (low, away, attacking))
     return jnp.any(reengaged)
 
 
@@ -330,3 +339,11 @@ def tag_episodes(units: UnitTrace, table: UnitTable, th: TagThresholds,
 def tags_from_rates(rates: np.ndarray, th: TagThresholds) -> list[str]:
     """Labels of the tags whose episode share reaches `min_episode_share`."""
     return [TAG_LABELS[n] for n, r in zip(TAG_NAMES, np.asarray(rates)) if r >= th.min_episode_share]
+
+
+def describe_tags(rates: np.ndarray, th: TagThresholds) -> str:
+    """'Focus fire 92%; Full aggression 61%': the tags an elite carries, with how often
+    each fired, most frequent first."""
+    fired = [(float(r), TAG_LABELS[n]) for n, r in zip(TAG_NAMES, np.asarray(rates))
+             if r >= th.min_episode_share]
+    return "; ".join(f"{label} {100 * r:.0f}%" for r, label in sorted(fired, reverse=True))

@@ -1,0 +1,114 @@
+"""`qd reevaluate`: every chosen elite on 512 fresh envs, with win rates and playstyle tags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from qd_cli.common import CliError, console
+
+
+def parse_cells(text: Optional[str]) -> Optional[list[int]]:
+    if text is None:
+        return None
+    try:
+        cells = [int(c) for c in text.replace(" ", "").split(",") if c]
+    except ValueError:
+        raise CliError(f"--cells must be comma-separated cell indices like 22,32, got {text!r}") \
+            from None
+    if not cells:
+        raise CliError("--cells is empty; give cell indices like 22,32")
+    return cells
+
+
+def load_run_repertoire(run_dir: Path):
+    """The repertoire of an evolve run directory, or a clean error."""
+    from qd_core.repertoire import RepertoireError, load_repertoire
+
+    if not Path(run_dir).is_dir():
+        raise CliError(f"run directory {run_dir} does not exist; give the --out of a "
+                       f"`qd evolve` run")
+    try:
+        return load_repertoire(run_dir)
+    except RepertoireError as e:
+        raise CliError(str(e)) from None
+
+
+def choose_cells(rep, threshold: float, top: Optional[int], cells: Optional[str]) -> list[int]:
+    from qd_core.repertoire import RepertoireError
+    from playstyle_eval.reevaluate import select_elites
+
+    try:
+        return select_elites(rep, threshold=threshold, top=top, cells=parse_cells(cells))
+    except (RepertoireError, ValueError) as e:
+        raise CliError(str(e)) from None
+
+
+def reevaluate(
+    run_dir: Path = typer.Argument(..., help="An evolve run directory."),
+    threshold: float = typer.Option(2.0, help="Re-evaluate every elite with fitness above this."),
+    top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
+    cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
+    num_envs: int = typer.Option(512, help="Fresh envs per elite, one episode each."),
+    seed: int = typer.Option(0, help="PRNG seed of the envs (the same for every elite)."),
+    tags_config: Optional[Path] = typer.Option(
+        None, help="TOML file with a [tags] table of playstyle thresholds."),
+    elite_batch: int = typer.Option(8, help="Elites vmapped together (memory vs speed)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing reevaluation.csv."),
+) -> None:
+    """Re-evaluate elites over fresh envs; writes RUN_DIR/reevaluation.csv and prints a table
+    with win rates (95 % Wilson interval) and playstyle tags.
+
+    Example: qd reevaluate runs/evo --threshold 2.0 --num-envs 512
+    """
+    from playstyle_eval.reevaluate import (
+        REEVALUATION_FILE, ReevaluationConfig, reevaluate as run_reevaluation,
+        write_reevaluation,
+    )
+    from playstyle_eval.tags import TagConfigError, load_tag_thresholds
+
+    try:
+        cfg = ReevaluationConfig(num_envs=num_envs, seed=seed, elite_batch=elite_batch).validate()
+        thresholds = load_tag_thresholds(tags_config)
+    except (ValueError, TagConfigError) as e:
+        raise CliError(str(e)) from None
+    rep = load_run_repertoire(run_dir)
+    out = Path(run_dir) / REEVALUATION_FILE
+    if out.exists() and not overwrite:
+        raise CliError(f"{out} already exists; pass --overwrite to replace it")
+    chosen = choose_cells(rep, threshold, top, cells)
+    with console.status(f"re-evaluating {len(chosen)} elite(s) x {num_envs} envs "
+                        f"(one compiled call)..."):
+        import time
+
+        start = time.perf_counter()
+        table = run_reevaluation(rep, chosen, cfg, thresholds)
+        seconds = time.perf_counter() - start
+    write_reevaluation(table, out)
+    print_table(table)
+    console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out}")
+
+
+def print_table(table) -> None:
+    view = Table(title="Re-evaluated elites", header_style="bold")
+    for name in ("cell", "movement, spread", "stored fit.", "fitness", "win rate (95% CI)",
+                 "return", "allies alive"):
+        view.add_column(name, justify="right", no_wrap=True)
+    view.add_column("tags (share of episodes)", min_width=30)
+    for r in table.itertuples():
+        view.add_row(
+            str(r.cell), f"{r.movement_share:.2f}, {r.ally_spread:.2f}", f"{r.stored_fitness:.3f}",
+            f"{r.fitness:.3f}",
+            f"{100 * r.win_rate:.1f}% ({100 * r.win_rate_low:.1f}-{100 * r.win_rate_high:.1f})",
+            f"{r.mean_return:.3f}", f"{r.mean_allies_alive:.2f}", r.tags or "-",
+        )
+    # stdout, not the stderr console: the table is the command's result.
+    from rich.console import Console
+
+    out = Console()
+    if not out.is_terminal:  # a pipe or log file gets a wide table instead of 80 columns
+        out = Console(width=160)
+    out.print(view)
