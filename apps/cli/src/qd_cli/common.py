@@ -18,7 +18,10 @@ class CliError(Exception):
 
 
 def fail(message: str) -> "typer.Exit":
-    console.print(f"[bold red]error:[/] {message}")
+    from rich.markup import escape
+
+    # Escaped: messages quote user input such as "[evolve]", which rich would eat as markup.
+    console.print(f"[bold red]error:[/] {escape(message)}")
     return typer.Exit(code=2)
 
 

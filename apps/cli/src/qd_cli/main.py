@@ -1,4 +1,4 @@
-"""The `qd` command: pretrain, evolve, reevaluate, render."""
+"""The `qd` command: pretrain, evolve, reevaluate, render, report, run."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from qd_cli.common import CliError, fail
 from qd_cli.evolve_cmd import evolve, export_elite
 from qd_cli.pretrain_cmd import pretrain
 from qd_cli.reevaluate_cmd import reevaluate
+from qd_cli.render_cmd import render, report
+from qd_cli.run_cmd import run
 
 app = typer.Typer(
     help="Find many different and strong SMAX team policies (QMIX + MAP-Elites).",
@@ -21,13 +23,17 @@ app = typer.Typer(
 
 @app.callback()
 def _root() -> None:
-    """Pipeline: qd pretrain -> qd evolve -> qd reevaluate -> qd render."""
+    """Pipeline: qd pretrain -> qd evolve -> qd reevaluate -> qd render -> qd report,
+    or all of it: qd run --preset demo."""
 
 
 app.command()(pretrain)
 app.command()(evolve)
 app.command("export-elite")(export_elite)
 app.command()(reevaluate)
+app.command()(render)
+app.command()(report)
+app.command()(run)
 
 
 # Typer runs commands inside its own exception handling; CliError must become a clean

@@ -1,0 +1,103 @@
+"""`qd render`: one GIF per chosen elite, all on the same PRNG key; `qd report`: the HTML page."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from qd_cli.common import CliError, console
+from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
+
+
+def _tags_by_cell(run_dir: Path) -> dict[int, str]:
+    """Tags from an earlier `qd reevaluate`, if there was one."""
+    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+    from qd_core.repertoire import RepertoireError
+
+    path = Path(run_dir) / REEVALUATION_FILE
+    if not path.is_file():
+        return {}
+    try:
+        table = read_reevaluation(path)
+    except (RepertoireError, ValueError) as e:
+        raise CliError(f"cannot read the tags in {path}: {e}") from None
+    return {int(r["cell"]): str(r["tags"]) for r in table.to_dict("records")}
+
+
+def render(
+    run_dir: Path = typer.Argument(..., help="An evolve run directory."),
+    cells: Optional[str] = typer.Option(None, help="Cells to render, e.g. 22,32."),
+    threshold: float = typer.Option(2.0, help="Else: every elite with fitness above this."),
+    top: Optional[int] = typer.Option(None, help="Else: the K best elites."),
+    seed: int = typer.Option(0, help="PRNG seed of the episode (the same for every elite)."),
+    out: Optional[Path] = typer.Option(None, help="GIF directory; default RUN_DIR/gifs."),
+    fps: int = typer.Option(16, help="GIF frames per second."),
+    overwrite: bool = typer.Option(False, help="Replace existing GIFs of these cells."),
+) -> None:
+    """Render one episode per elite as RUN_DIR/gifs/cell_<i>.gif, units by type and team,
+    health bars, attacks, and the cell, fitness and tags (from `qd reevaluate`) in the frame.
+
+    Example: qd render runs/evo --cells 22,32 --seed 0
+    """
+    import jax
+
+    from playstyle_eval.render import render_gif
+    from playstyle_eval.report import GIF_DIR
+    from qmix_rl.checkpoint import atomic_write_text
+    from qmix_rl.env import TeamEnv
+    from qmix_rl.networks import TeamNetworks
+
+    if fps < 1:
+        raise CliError(f"--fps must be >= 1, got {fps}")
+    rep = load_run_repertoire(run_dir)
+    chosen = choose_cells(rep, threshold, top, cells)
+    gif_dir = Path(out) if out is not None else Path(run_dir) / GIF_DIR
+    existing = [gif_dir / f"cell_{c}.gif" for c in chosen if (gif_dir / f"cell_{c}.gif").exists()]
+    if existing and not overwrite:
+        raise CliError(f"{existing[0]} already exists; pass --overwrite to replace it")
+    try:
+        gif_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CliError(f"cannot create {gif_dir}: {e.strerror}") from None
+    tags = _tags_by_cell(run_dir)
+    team_env = TeamEnv(rep.spec.scenario)
+    nets = TeamNetworks(team_env.spec, rep.network)
+    key = jax.random.PRNGKey(seed)
+    meta_path = gif_dir / "gifs.json"
+    entries = {e["file"]: e for e in (json.loads(meta_path.read_text())
+                                      if meta_path.is_file() else [])}
+    for i, cell in enumerate(chosen, 1):
+        caption = f"cell {cell} | fitness {rep.fitness[cell]:.3f}"
+        if tags.get(cell):
+            caption += f" | {tags[cell]}"
+        start = time.perf_counter()
+        path = render_gif(gif_dir / f"cell_{cell}.gif", team_env, nets, rep.elite(cell), key,
+                          caption=caption, fps=fps)
+        entries[path.name] = {"file": path.name, "cell": int(cell), "seed": seed,
+                              "caption": caption}
+        console.print(f"[{i}/{len(chosen)}] {path} ({time.perf_counter() - start:.1f} s)")
+    atomic_write_text(meta_path, json.dumps(sorted(entries.values(), key=lambda e: e["cell"]),
+                                            indent=2) + "\n")
+
+
+def report(
+    run_dir: Path = typer.Argument(..., help="An evolve run directory."),
+    out: Optional[Path] = typer.Option(None, help="HTML file; default RUN_DIR/report.html."),
+) -> None:
+    """Write one self-contained HTML page: heat map, curves, seed learning curves, the
+    re-evaluation table with tags and the GIFs. Rewritten on each call (it only summarises).
+
+    Example: qd report runs/evo
+    """
+    from playstyle_eval.report import write_report
+
+    load_run_repertoire(run_dir)  # a clean error for a missing or damaged run
+    try:
+        path = write_report(Path(run_dir), out)
+    except OSError as e:
+        raise CliError(f"cannot write the report: {e}") from None
+    console.print(f"report written to {path}")

@@ -1,0 +1,172 @@
+"""`qd run`: the whole job from a preset file, pretrain -> evolve -> reevaluate -> render ->
+report, each stage being the ordinary `qd` command with the preset's options.
+
+A preset is a TOML file with one table per stage ([pretrain], [evolve], [reevaluate],
+[render]) whose keys are that command's long options (`total_steps = "5e5"` is
+`--total-steps 5e5`), plus an optional [tags] table of playstyle thresholds. A stage whose
+table is absent is skipped, except that re-evaluation, rendering and the report always run
+after an evolve. Bundled presets live in `qd_cli/presets/`; `--show-preset` prints one.
+
+Layout of --out: preset.toml (the preset used), pretrain/, evolve/ (with reevaluation.csv
+and gifs/), tags.toml when the preset sets tags, and report.html.
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+from qd_cli.common import CliError, console, prepare_out_dir
+
+PRESET_DIR = Path(__file__).parent / "presets"
+STAGES = ("pretrain", "evolve", "reevaluate", "render")
+# Set by the pipeline itself: a preset giving them would fight over the run's layout.
+_MANAGED = {"out", "overwrite", "resume", "run_dir", "tags_config"}
+PRETRAINED_SEED = "pretrain"  # in [evolve] seed_policy: this pipeline's pretrained policy
+
+
+def bundled_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def resolve_preset(name: str) -> Path:
+    """A bundled preset name (demo, thesis) or a path to a TOML file."""
+    if (PRESET_DIR / f"{name}.toml").is_file() and not Path(name).suffix:
+        return PRESET_DIR / f"{name}.toml"
+    path = Path(name)
+    if not path.is_file():
+        raise CliError(f"no preset {name!r}: give a bundled preset ({', '.join(bundled_presets())}) "
+                       f"or the path of a TOML file")
+    return path
+
+
+def load_preset(path: Path) -> dict[str, Any]:
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise CliError(f"preset {path} is not readable TOML: {e}") from None
+    unknown = sorted(set(data) - set(STAGES) - {"tags"})
+    if unknown:
+        raise CliError(f"preset {path}: unknown table(s) {', '.join(unknown)}; valid tables: "
+                       f"{', '.join((*STAGES, 'tags'))}")
+    if "evolve" not in data:
+        raise CliError(f"preset {path} has no [evolve] table; the pipeline needs one")
+    return data
+
+
+def stage_args(group, stage: str, options: dict[str, Any], preset: Path) -> list[str]:
+    """The command line of one stage, checked against that command's options."""
+    command = group.commands[stage]
+    known = {p.name: p for p in command.params if p.param_type_name == "option"}
+    args: list[str] = []
+    for key, value in options.items():
+        name = key.replace("-", "_")
+        if name in _MANAGED or name not in known:
+            valid = ", ".join(sorted(n for n in known if n not in _MANAGED))
+            raise CliError(f"preset {preset}: [{stage}] {key} is not an option the pipeline "
+                           f"passes to `qd {stage}`; valid keys: {valid}")
+        flag = "--" + name.replace("_", "-")
+        if known[name].is_flag:
+            if not isinstance(value, bool):
+                raise CliError(f"preset {preset}: [{stage}] {key} must be true or false")
+            args += [flag] if value else []
+        elif isinstance(value, list):
+            for item in value:
+                args += [flag, str(item)]
+        else:
+            args += [flag, str(value)]
+    return args
+
+
+def _write_tags(path: Path, tags: dict[str, Any]) -> None:
+    from playstyle_eval.tags import TagConfigError, TagThresholds
+    from qmix_rl.checkpoint import atomic_write_text
+
+    try:
+        TagThresholds.from_dict(tags)
+    except TagConfigError as e:
+        raise CliError(f"preset [tags]: {e}") from None
+    atomic_write_text(path, "[tags]\n" + "".join(f"{k} = {v!r}\n" for k, v in tags.items()))
+
+
+def run(
+    preset: str = typer.Option("demo", help="Bundled preset (demo, thesis) or a TOML file."),
+    out: Path = typer.Option(Path("runs/demo"), help="Directory for every stage's files."),
+    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+    show_preset: Optional[str] = typer.Option(
+        None, help="Print this preset's file (to copy and edit) and exit."),
+) -> None:
+    """Run the whole job: pretrain -> evolve (seeded) -> reevaluate -> render -> report.
+
+    Example: qd run --preset demo --out runs/demo
+    """
+    if show_preset is not None:
+        typer.echo(resolve_preset(show_preset).read_text(), nl=False)
+        return
+    from qd_cli.main import app
+
+    group = typer.main.get_command(app)
+    preset_path = resolve_preset(preset)
+    data = load_preset(preset_path)
+    text = preset_path.read_text()
+    plan: list[tuple[str, list[str]]] = []
+    pretrain_dir, evolve_dir = out / "pretrain", out / "evolve"
+    if "pretrain" in data:
+        plan.append(("pretrain", stage_args(group, "pretrain", data["pretrain"], preset_path)
+                     + ["--out", str(pretrain_dir)]))
+    evolve = dict(data["evolve"])
+    seeds = evolve.get("seed_policy", [])
+    seeds = [seeds] if isinstance(seeds, str) else list(seeds)
+    if PRETRAINED_SEED in seeds and "pretrain" not in data:
+        raise CliError(f"preset {preset_path}: [evolve] seeds from {PRETRAINED_SEED!r} but the "
+                       f"preset has no [pretrain] table")
+    evolve["seed_policy"] = [str(pretrain_dir / "policy.safetensors") if s == PRETRAINED_SEED
+                             else s for s in seeds]
+    plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
+                 + ["--out", str(evolve_dir)]))
+    tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
+    plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
+        group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))
+    plan.append(("render", [str(evolve_dir)] + stage_args(
+        group, "render", data.get("render", {}), preset_path)))
+    plan.append(("report", [str(evolve_dir), "--out", str(out / "report.html")]))
+
+    # Parse every stage's command line now, so a typo in the preset fails before an
+    # hour of pretraining rather than after it.
+    from typer._click.exceptions import ClickException
+
+    for stage, args in plan:
+        try:
+            group.commands[stage].make_context(stage, list(args))
+        except ClickException as e:
+            raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
+    out = prepare_out_dir(out, overwrite)
+    from qmix_rl.checkpoint import atomic_write_text
+
+    atomic_write_text(out / "preset.toml", text)
+    if data.get("tags"):
+        _write_tags(out / "tags.toml", data["tags"])
+    timings = []
+    started = time.perf_counter()
+    for i, (stage, args) in enumerate(plan, 1):
+        console.rule(f"[bold]stage {i}/{len(plan)}: qd {stage}")
+        console.print("qd " + " ".join([stage, *args]), style="dim")
+        t0 = time.perf_counter()
+        try:
+            code = group.main([stage, *args], prog_name="qd", standalone_mode=False)
+        except ClickException as e:
+            console.print(f"[bold red]error:[/] {e.format_message()}")
+            code = 2
+        if code not in (None, 0):
+            console.print(f"[bold red]stage {stage} failed[/] (exit code {code}); the files of the "
+                          f"earlier stages are in {out}")
+            raise typer.Exit(code=code)
+        timings.append((stage, time.perf_counter() - t0))
+    total = time.perf_counter() - started
+    console.rule("[bold]done")
+    console.print("  ".join(f"{s} {t:.0f} s" for s, t in timings) + f"  total {total:.0f} s")
+    console.print(f"open the report: {out / 'report.html'}")

@@ -1,0 +1,172 @@
+"""The run report: one self-contained HTML page (images and GIFs inlined as data URIs), so it
+can be mailed or archived as a single file. It is what a designer opens first.
+
+Sections: the run's config and final metrics, the fitness heat map, the metric curves, the
+learning curve of each seed policy that has one, the re-evaluation table with tags, and the
+GIFs. A missing part says which command makes it instead of failing the page.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+from pathlib import Path
+from typing import Optional
+
+from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
+from qmix_rl.checkpoint import BUILTIN_PREFIX, atomic_write_text, resolve_policy_path
+
+REPORT_FILE = "report.html"
+GIF_DIR = "gifs"
+
+_STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
+h1 { margin-bottom: 0.2em; } h2 { border-bottom: 1px solid #ccc; padding-bottom: 0.2em; }
+table { border-collapse: collapse; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: right; }
+td.tags, th.tags { text-align: left; }
+.note { color: #a60; } .grid { display: flex; flex-wrap: wrap; gap: 1em; }
+figure { margin: 0; } figcaption { font-size: 0.85em; max-width: 480px; }
+img { max-width: 100%; }
+"""
+
+
+def _data_uri(path: Path, mime: str) -> str:
+    return f"data:{mime};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"
+
+
+def _image(path: Path, alt: str, mime: str = "image/png") -> str:
+    return f'<img src="{_data_uri(path, mime)}" alt="{html.escape(alt)}">'
+
+
+def _missing(what: str, command: str) -> str:
+    return f'<p class="note">No {html.escape(what)} yet: run <code>{html.escape(command)}</code>.</p>'
+
+
+def seed_learning_curves(run_dir: Path, seed_refs: list[str]) -> list[tuple[str, Path]]:
+    """(seed ref, learning-curve PNG) for each seed policy that has one: a bundled policy's
+    ships next to it; a pretrain run's lies in its run directory."""
+    found = []
+    for ref in seed_refs:
+        try:
+            path = resolve_policy_path(ref)
+        except ValueError:
+            continue
+        if ref.startswith(BUILTIN_PREFIX):
+            candidates = [path.with_name(f"{path.stem}_learning_curve.png")]
+        else:
+            # Seed paths are recorded as given, relative to where `qd evolve` ran.
+            candidates = [path.parent / "learning_curve.png",
+                          run_dir.parent / path.parent.name / "learning_curve.png"]
+        for c in candidates:
+            if c.is_file():
+                found.append((ref, c))
+                break
+    return found
+
+
+def _metrics_summary(run_dir: Path) -> str:
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        return _missing("metrics", f"qd evolve --out {run_dir}")
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return _missing("metrics", f"qd evolve --resume {run_dir}")
+    last = rows[-1]
+    return (
+        f"<p>{int(float(last['iteration'])):,} iterations, {int(float(last['env_steps'])):,} env "
+        f"steps in {float(last['wall_time']):,.0f} s: coverage <b>{float(last['coverage']):.0f}%</b>, "
+        f"max fitness <b>{float(last['max_fitness']):.3f}</b>, QD score "
+        f"<b>{float(last['qd_score']):.2f}</b>.</p>"
+    )
+
+
+def _reevaluation_table(run_dir: Path) -> str:
+    path = run_dir / REEVALUATION_FILE
+    if not path.is_file():
+        return _missing("re-evaluation", f"qd reevaluate {run_dir}")
+    table = read_reevaluation(path)
+    head = ("cell", "movement share", "ally spread", "stored fitness", "fitness",
+            "win rate (95% CI)", "mean return", "allies alive", "episodes")
+    out = ["<table><tr>", *(f"<th>{h}</th>" for h in head), '<th class="tags">tags</th>']
+    out += [f'<th title="{html.escape(TAG_LABELS[n])}">{html.escape(TAG_LABELS[n])}</th>'
+            for n in TAG_NAMES if f"tag_{n}" in table.columns]
+    out.append("</tr>")
+    for r in table.to_dict("records"):
+        cells = (
+            r["cell"], f"{r['movement_share']:.2f}", f"{r['ally_spread']:.2f}",
+            f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}",
+            f"{100 * r['win_rate']:.1f}% ({100 * r['win_rate_low']:.1f}-"
+            f"{100 * r['win_rate_high']:.1f})",
+            f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r.get("episodes", ""),
+        )
+        out.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells))
+        out.append(f'<td class="tags">{html.escape(str(r["tags"]) or "-")}</td>')
+        out += [f"<td>{100 * float(r[f'tag_{n}']):.0f}%</td>"
+                for n in TAG_NAMES if f"tag_{n}" in r]
+        out.append("</tr>")
+    out.append("</table><p>Tag columns: share of the re-evaluation episodes in which the rule "
+               "fired; an elite carries a tag when it fired often enough (see the tag "
+               "thresholds in the README).</p>")
+    return "".join(out)
+
+
+def _gifs(run_dir: Path, gif_dir: Path) -> str:
+    gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
+        if gif_dir.is_dir() else []
+    if not gifs:
+        return _missing("GIFs", f"qd render {run_dir}")
+    captions = {}
+    meta = gif_dir / "gifs.json"
+    if meta.is_file():
+        captions = {e["file"]: e["caption"] for e in json.loads(meta.read_text())}
+    figs = [
+        f"<figure>{_image(g, g.stem, 'image/gif')}<figcaption>"
+        f"{html.escape(captions.get(g.name, g.stem))}</figcaption></figure>"
+        for g in gifs
+    ]
+    return '<div class="grid">' + "".join(figs) + "</div>"
+
+
+def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
+    run_dir = Path(run_dir)
+    gif_dir = Path(gif_dir) if gif_dir is not None else run_dir / GIF_DIR
+    config = {}
+    if (run_dir / "config.json").is_file():
+        config = json.loads((run_dir / "config.json").read_text())
+    evolve = config.get("evolve", {})
+    seeds = config.get("seed_policies", [])
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>QD run {html.escape(run_dir.name)}"
+        f"</title><style>{_STYLE}</style></head><body>",
+        f"<h1>Playstyle repertoire: {html.escape(str(run_dir))}</h1>",
+        f"<p>Scenario <b>{html.escape(str(evolve.get('scenario', '?')))}</b>; seed policies: "
+        f"{html.escape(', '.join(seeds) or 'none')}.</p>",
+        _metrics_summary(run_dir),
+        "<h2>Fitness over the grid</h2>",
+        "<p>x: movement share, y: ally spread; cell index = column + 10 x row.</p>",
+        _image(run_dir / "heatmap.png", "heat map") if (run_dir / "heatmap.png").is_file()
+        else _missing("heat map", f"qd evolve --out {run_dir}"),
+        "<h2>Coverage, max fitness and QD score</h2>",
+        _image(run_dir / "curves.png", "curves") if (run_dir / "curves.png").is_file()
+        else _missing("metric curves", f"qd evolve --out {run_dir}"),
+        "<h2>Seed policies</h2>",
+    ]
+    curves = seed_learning_curves(run_dir, seeds)
+    parts += [f"<h3>{html.escape(ref)}</h3>{_image(p, ref)}" for ref, p in curves] or [
+        "<p>No seed policy with a learning curve.</p>"]
+    parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
+              "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),
+              "<h2>Config</h2>", f"<pre>{html.escape(json.dumps(config, indent=2))}</pre>",
+              "</body></html>"]
+    return "\n".join(parts)
+
+
+def write_report(run_dir: Path, out: Optional[Path] = None) -> Path:
+    out = Path(out) if out is not None else Path(run_dir) / REPORT_FILE
+    atomic_write_text(out, build_report(run_dir))
+    return out
