@@ -1,0 +1,159 @@
+"""qd reevaluate / render / report / run as a user runs them: files, messages, exit codes."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+
+import imageio.v3 as iio
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from qd_cli.main import app
+
+runner = CliRunner()
+# The same sizes as tests/test_reevaluate.py, so the compiled re-evaluation is shared.
+REEVAL = ["--num-envs", "32", "--elite-batch", "2"]
+
+
+@pytest.fixture()
+def run_dir(builtin_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(builtin_run, out)
+    return out
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    assert "Traceback" not in result.output
+    return result
+
+
+def test_reevaluate_writes_the_table_and_refuses_to_overwrite(run_dir):
+    result = invoke("reevaluate", run_dir, *REEVAL, "--cells", "32,5,77")
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False)
+    assert table["cell"].tolist() == [32, 5, 77]
+    assert (table["episodes"] == 32).all()
+    assert "Re-evaluated elites" in result.output and "95% CI" in result.output
+    again = invoke("reevaluate", run_dir, *REEVAL)
+    assert again.exit_code == 2 and "--overwrite" in again.output
+    assert invoke("reevaluate", run_dir, *REEVAL, "--overwrite").exit_code == 0
+    # The default threshold 2.0 keeps the two elites stored above it.
+    assert pd.read_csv(run_dir / "reevaluation.csv")["cell"].tolist() == [32, 5]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--threshold", "2.9"], "no elite has fitness above 2.9"),
+    (["--cells", "40"], "cell 40 is empty"),
+    (["--cells", "a,b"], "--cells must be comma-separated"),
+    (["--num-envs", "0"], "num_envs must be >= 1"),
+])
+def test_reevaluate_bad_input_is_a_clean_error(run_dir, args, message):
+    result = invoke("reevaluate", run_dir, *args)
+    assert result.exit_code == 2 and message in result.output
+    assert not (run_dir / "reevaluation.csv").exists()
+
+
+def test_missing_and_damaged_runs_are_clean_errors(tmp_path):
+    for command in ("reevaluate", "render", "report"):
+        result = invoke(command, tmp_path / "nope")
+        assert result.exit_code == 2 and "does not exist" in result.output
+    (tmp_path / "repertoire.safetensors").write_bytes(b"\x00" * 64)
+    for command in ("reevaluate", "render", "report"):
+        result = invoke(command, tmp_path)
+        assert result.exit_code == 2 and "not a readable repertoire" in result.output
+
+
+def test_render_report_with_tags_in_the_frames(run_dir):
+    assert invoke("reevaluate", run_dir, *REEVAL, "--cells", "32,5").exit_code == 0
+    result = invoke("render", run_dir, "--cells", "32,77", "--seed", "3")
+    assert result.exit_code == 0, result.output
+    frames = iio.imread(run_dir / "gifs" / "cell_32.gif", index=None)
+    assert frames.ndim == 4 and len(frames) > 1
+    meta = {e["cell"]: e for e in json.loads((run_dir / "gifs" / "gifs.json").read_text())}
+    tags = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False).set_index("cell")
+    assert meta[32]["caption"].startswith("cell 32 | fitness 2.600")
+    if tags.loc[32, "tags"]:
+        assert tags.loc[32, "tags"] in meta[32]["caption"]
+    assert meta[77]["caption"] == "cell 77 | fitness 1.000"  # not re-evaluated: no tags
+    again = invoke("render", run_dir, "--cells", "32")
+    assert again.exit_code == 2 and "--overwrite" in again.output
+
+    result = invoke("report", run_dir)
+    assert result.exit_code == 0, result.output
+    page = (run_dir / "report.html").read_text()
+    gifs = re.findall(r'src="data:image/gif;base64,([^"]+)"', page)
+    assert len(gifs) == 2
+    assert base64.b64decode(gifs[0]) == (run_dir / "gifs" / "cell_32.gif").read_bytes()
+    assert "<td>32</td>" in page and "No heat map yet" in page  # a synthetic run has none
+
+
+def test_run_pipeline_end_to_end(tmp_path):
+    """A tiny preset through every stage: pretrain -> evolve seeded with it -> reevaluate ->
+    render -> report, as `qd run` does for the demo."""
+    preset = tmp_path / "tiny.toml"
+    preset.write_text("""
+[pretrain]
+total_steps = 2048
+hidden_size = 32
+num_envs = 8
+test_envs = 16
+test_every = 0.5
+gradient_steps = 1
+
+[evolve]
+seed_policy = ["pretrain"]
+total_steps = 1600
+num_envs = 2
+batch_size = 4
+pg_offspring = 2
+random_init = 3
+gradient_steps = 3
+minibatch_episodes = 4
+buffer_episodes = 64
+checkpoint_every = 2
+chunk_iterations = 2
+
+[reevaluate]
+threshold = -100.0
+num_envs = 16
+
+[render]
+top = 1
+
+[tags]
+focus_min_share = 0.6
+""")
+    out = tmp_path / "demo"
+    result = invoke("run", "--preset", preset, "--out", out)
+    assert result.exit_code == 0, result.output
+    assert (out / "pretrain" / "policy.safetensors").is_file()
+    config = json.loads((out / "evolve" / "config.json").read_text())
+    assert config["seed_policies"] == [str(out / "pretrain" / "policy.safetensors")]
+    table = pd.read_csv(out / "evolve" / "reevaluation.csv", keep_default_na=False)
+    assert len(table) >= 1 and (table["episodes"] == 16).all()
+    assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64") >= 3  # heat map, curves, seed learning curve
+    assert "data:image/gif;base64" in page
+    assert "focus_min_share = 0.6" in (out / "tags.toml").read_text()
+    again = invoke("run", "--preset", preset, "--out", out)
+    assert again.exit_code == 2 and "--overwrite" in again.output
+
+
+def test_run_refuses_a_bad_preset_before_starting(tmp_path):
+    preset = tmp_path / "bad.toml"
+    preset.write_text("[pretrain]\ntotal_steps = 2048\n[evolve]\nnum_envs = 'lots'\n")
+    result = invoke("run", "--preset", preset, "--out", tmp_path / "o")
+    assert result.exit_code == 2 and "[evolve]" in result.output and "--num-envs" in result.output
+    assert not (tmp_path / "o").exists()
+    preset.write_text("[evolve]\nseed_policy = ['pretrain']\n")
+    result = invoke("run", "--preset", preset, "--out", tmp_path / "o")
+    assert result.exit_code == 2 and "no [pretrain] table" in result.output
+    assert invoke("run", "--preset", "nope").exit_code == 2
+    shown = invoke("run", "--show-preset", "demo")
+    assert shown.exit_code == 0 and "[evolve]" in shown.output
