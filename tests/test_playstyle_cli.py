@@ -76,7 +76,7 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     assert frames.ndim == 4 and len(frames) > 1
     meta = {e["cell"]: e for e in json.loads((run_dir / "gifs" / "gifs.json").read_text())}
     tags = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False).set_index("cell")
-    assert meta[32]["caption"].startswith("cell 32 | fitness 2.600")
+    assert meta[32]["caption"].startswith("cell 32 | fitness 2.600")  # then a line of tags
     if tags.loc[32, "tags"]:
         assert tags.loc[32, "tags"] in meta[32]["caption"]
     assert meta[77]["caption"] == "cell 77 | fitness 1.000"  # not re-evaluated: no tags

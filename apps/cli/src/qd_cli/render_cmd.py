@@ -73,7 +73,7 @@ def render(
     for i, cell in enumerate(chosen, 1):
         caption = f"cell {cell} | fitness {rep.fitness[cell]:.3f}"
         if tags.get(cell):
-            caption += f" | {tags[cell]}"
+            caption += f"\n{tags[cell]}"
         start = time.perf_counter()
         path = render_gif(gif_dir / f"cell_{cell}.gif", team_env, nets, rep.elite(cell), key,
                           caption=caption, fps=fps)

@@ -25,6 +25,8 @@ from qmix_rl.rollout import FIRST_ATTACK_ACTION
 
 DEFAULT_TICKS_PER_FRAME = 2  # 4 frames per env step: smooth enough, half the drawing
 DEFAULT_FPS = 20  # GIF delays are whole centiseconds; 50 ms is exact (2.5x game speed)
+VIEW_MARGIN = 2.0  # map units around the units' extent
+MIN_VIEW = 12.0  # never zoom closer than this many map units
 END_HOLD_MS = 1500  # the last frame lingers so a looping GIF shows how the fight ended
 
 TEAM_COLOURS = ((40, 100, 220), (210, 50, 40))  # allies, enemies
@@ -139,6 +141,24 @@ def _font(px: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
         return ImageFont.load_default()
 
 
+def _wrap(text: str, font, width: float) -> list[str]:
+    """Caption lines: breaks at newlines, then between words where a line would overflow
+    (a frame is only `size` wide and tag lists are long)."""
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength
+    lines = []
+    for paragraph in text.split("\n"):
+        line = ""
+        for word in paragraph.split(" "):
+            candidate = f"{line} {word}" if line else word
+            if line and measure(candidate, font=font) > width:
+                lines.append(line)
+                line = word
+            else:
+                line = candidate
+        lines.append(line)
+    return lines
+
+
 def _palette() -> list[tuple[int, int, int]]:
     """Every colour the frames use, plus the blends of the antialiased header text."""
     colours = [BACKGROUND, HEADER_BG, INK, DEAD_COLOUR, HEALTH_LOST, HEALTH_LEFT, WHITE,
@@ -161,19 +181,31 @@ def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
     writing a per-frame colour quantisation, its slowest part by far."""
     smax = team_env.env
     _check_ticks_per_frame(team_env, ticks_per_frame)
-    header = max(28, size // 10)
     pad = max(4, size // 80)
+    line_h = max(14, size // 20)
+    caption_font = _font(max(10, line_h * 2 // 3))
+    lines = _wrap(caption, caption_font, size - 2 * pad)
+    header = line_h * (len(lines) + 1)  # the caption's lines, then the status line
+    status_y = header - line_h // 2
     side = size - header - 2 * pad
     ox, oy = (size - side) // 2, header + pad
-    sx, sy = side / smax.map_width, side / smax.map_height
-    to_px = lambda p: np.stack([ox + p[..., 0] * sx, oy + side - p[..., 1] * sy], axis=-1)
+    # Zoom to the square the episode's units ever occupy (plus a margin), inside the map:
+    # battles use a small part of the 32 x 32 map, and at full-map scale units are specks.
+    seen = ticks.positions.reshape(-1, 2)
+    extent = float(min(max(np.ptp(seen, axis=0).max() + 2 * VIEW_MARGIN, MIN_VIEW),
+                       smax.map_width, smax.map_height))
+    centre = (seen.min(axis=0) + seen.max(axis=0)) / 2
+    view_lo = np.clip(centre - extent / 2, 0.0, [smax.map_width - extent,
+                                                smax.map_height - extent])
+    sx = sy = side / extent
+    to_px = lambda p: np.stack([ox + (p[..., 0] - view_lo[0]) * sx,
+                                oy + side - (p[..., 1] - view_lo[1]) * sy], axis=-1)
 
     types = ticks.unit_types.astype(int)
     teams = ticks.unit_teams.astype(int)
     radius = np.maximum(np.asarray(smax.unit_type_radiuses)[types] * sx, 3.0)  # visible
     max_health = np.asarray(smax.unit_type_health)[types]
     letters = [smax.unit_type_shorthands[t] for t in types]
-    caption_font = _font(max(10, header // 3))
     unit_font = _font(max(8, int(radius.max() * 1.3)))
     max_steps, dt = team_env.spec.max_steps, float(smax.time_per_step)
     colours = _palette()
@@ -185,13 +217,17 @@ def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
     bg_rgb = Image.new("RGB", (size, size), BACKGROUND)
     bg = ImageDraw.Draw(bg_rgb)
     bg.rectangle([0, 0, size, header], fill=HEADER_BG)
-    bg.text((pad, header // 4), caption, fill=INK, font=caption_font, anchor="lm")
+    for i, line in enumerate(lines):
+        bg.text((pad, line_h * i + line_h // 2), line, fill=INK, font=caption_font, anchor="lm")
     bg.rectangle([ox, oy, ox + side, oy + side], outline=INK, width=2)
+    bg.text((ox + side - 4, oy + side - 4), f"view {extent:.0f} x {extent:.0f} of the "
+            f"{smax.map_width} x {smax.map_height} map", fill=INK, font=caption_font,
+            anchor="rd")
     x = size - pad  # legend, right-aligned: team colours, then the unit letters
     for text, colour in reversed([("allies", TEAM_COLOURS[0]), ("enemies", TEAM_COLOURS[1]),
                                   *[(f"{smax.unit_type_shorthands[t]}={smax.unit_type_names[t]}",
                                      INK) for t in sorted(set(types.tolist()))]]):
-        bg.text((x, header * 3 // 4), text, fill=colour, font=caption_font, anchor="rm")
+        bg.text((x, status_y), text, fill=colour, font=caption_font, anchor="rm")
         x -= bg.textlength(text + "  ", font=caption_font)
     palette_img = Image.new("P", (1, 1))
     palette_img.putpalette([v for c in colours for v in c])
@@ -204,7 +240,7 @@ def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
         # The game time differs on every frame, so the GIF writer never merges frames and
         # the GIF has exactly the frames drawn here.
         status = f"step {ticks.env_step[f]}/{max_steps}   t {ticks.tick[f] * dt:5.2f} s"
-        d.text((pad, header * 3 // 4), status, fill=ink[INK], font=caption_font, anchor="lm")
+        d.text((pad, status_y), status, fill=ink[INK], font=caption_font, anchor="lm")
         xy, alive, target = to_px(ticks.positions[f]), ticks.alive[f], ticks.attack_target[f]
         for u in np.flatnonzero(~alive):
             r = radius[u] * 0.7
@@ -231,7 +267,8 @@ def draw_frames(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int 
     the ticks per env step), so every env-step boundary is drawn:
     1 + steps * ticks_per_step / ticks_per_frame frames. Frames show each unit as a circle
     in its team's colour with its type's letter and a health bar, dead units as grey rings,
-    a line from every attacker to its target, the map border, `caption`, the env step and
+    a line from every attacker to its target, the border of the view (zoomed to the square
+    the units ever occupy), `caption`, the env step and
     the game time."""
     return [np.asarray(im.convert("RGB"))
             for im in _draw(ticks, team_env, caption, size, ticks_per_frame)]
