@@ -30,7 +30,7 @@ def main() -> None:
     ck = load_policy_checkpoint("builtin:2s3z")
     rng = np.random.default_rng(0)
     stacked = jax.tree.map(
-        lambda x: np.stack([x + (0.002 * i) * rng.standard_normal(x.shape).astype(x.dtype)
+        lambda x: np.stack([x + (0.001 * i) * rng.standard_normal(x.shape).astype(x.dtype)
                             for i in range(a.elites)]), ck.params)
     evaluate = make_reevaluator(ck.spec, ck.network, a.num_envs, a.elite_batch, TagThresholds())
     episodes = a.elites * a.num_envs
@@ -43,7 +43,8 @@ def main() -> None:
         seconds = time.perf_counter() - start
         steps = float(np.sum(stats.length))
         print(f"{label}: {seconds:.1f} s, {episodes / seconds:,.0f} episodes/s, "
-              f"{steps / seconds:,.0f} env steps/s, mean win rate {float(np.mean(stats.won)):.3f}")
+              f"{steps / seconds:,.0f} env steps/s; win rate per elite "
+              f"{', '.join(f'{w:.3f}' for w in np.mean(stats.won, axis=1))}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"peak resident set: {peak:.2f} GiB")
 

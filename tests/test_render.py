@@ -1,3 +1,6 @@
+"""The jitted renderer: the same episode as the greedy rollout, frames that follow the units,
+and GIFs written atomically."""
+
 import itertools
 from typing import NamedTuple
 
