@@ -34,8 +34,10 @@ def table(rep):
 def test_reevaluation_matches_an_independent_rollout(rep, table):
     team_env = TeamEnv(rep.spec.scenario)
     nets = TeamNetworks(rep.spec, rep.network)
+    # One compiled plain rollout, not the re-evaluation's code path.
+    plain_rollout = jax.jit(lambda p, k: greedy_rollout(team_env, nets, p, k, ENVS).stats)
     for i, cell in enumerate([32, 5, 77]):
-        plain = greedy_rollout(team_env, nets, rep.elite(cell), reevaluation_key(0), ENVS).stats
+        plain = plain_rollout(rep.elite(cell), reevaluation_key(0))
         row = table.iloc[i]
         assert row["cell"] == cell
         assert row["win_rate"] == pytest.approx(float(np.mean(plain.won)))
