@@ -95,7 +95,8 @@ def _write_tags(path: Path, tags: dict[str, Any]) -> None:
 
 def run(
     preset: str = typer.Option("demo", help="Bundled preset (demo, thesis) or a TOML file."),
-    out: Path = typer.Option(Path("runs/demo"), help="Directory for every stage's files."),
+    out: Optional[Path] = typer.Option(
+        None, help="Directory for every stage's files; default runs/<preset name>."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
     show_preset: Optional[str] = typer.Option(
         None, help="Print this preset's file (to copy and edit) and exit."),
@@ -112,6 +113,7 @@ def run(
     group = typer.main.get_command(app)
     preset_path = resolve_preset(preset)
     data = load_preset(preset_path)
+    out = Path(out) if out is not None else Path("runs") / preset_path.stem
     text = preset_path.read_text()
     plan: list[tuple[str, list[str]]] = []
     pretrain_dir, evolve_dir = out / "pretrain", out / "evolve"
