@@ -91,6 +91,10 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     assert base64.b64decode(gifs[0]) == (run_dir / "gifs" / "cell_32.gif").read_bytes()
     assert "<td>32</td>" in page and "No heat map yet" in page  # a synthetic run has none
 
+    (run_dir / "reevaluation.csv").write_bytes(b"\xff\xfe\x00garbage")
+    result = invoke("report", run_dir)
+    assert result.exit_code == 2 and "re-evaluation table" in result.output
+
 
 def test_run_pipeline_end_to_end(tmp_path):
     """A tiny preset through every stage: pretrain -> evolve seeded with it -> reevaluate ->
@@ -154,6 +158,10 @@ def test_run_refuses_a_bad_preset_before_starting(tmp_path):
     preset.write_text("[evolve]\nseed_policy = ['pretrain']\n")
     result = invoke("run", "--preset", preset, "--out", tmp_path / "o")
     assert result.exit_code == 2 and "no [pretrain] table" in result.output
+    preset.write_text("[evolve]\nnum_envs = 2\n[tags]\nfocus_share = 0.9\n")
+    result = invoke("run", "--preset", preset, "--out", tmp_path / "o")
+    assert result.exit_code == 2 and "unknown tag threshold" in result.output
+    assert not (tmp_path / "o").exists()
     assert invoke("run", "--preset", "nope").exit_code == 2
     shown = invoke("run", "--show-preset", "demo")
     assert shown.exit_code == 0 and "[evolve]" in shown.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -82,8 +83,6 @@ def reevaluate(
     chosen = choose_cells(rep, threshold, top, cells)
     with console.status(f"re-evaluating {len(chosen)} elite(s) x {num_envs} envs "
                         f"(one compiled call)..."):
-        import time
-
         start = time.perf_counter()
         table = run_reevaluation(rep, chosen, cfg, thresholds)
         seconds = time.perf_counter() - start
@@ -98,12 +97,13 @@ def print_table(table) -> None:
                  "return", "allies alive"):
         view.add_column(name, justify="right", no_wrap=True)
     view.add_column("tags (share of episodes)", min_width=30)
-    for r in table.itertuples():
+    from playstyle_eval.reevaluate import win_rate_text
+
+    for r in table.to_dict("records"):
         view.add_row(
-            str(r.cell), f"{r.movement_share:.2f}, {r.ally_spread:.2f}", f"{r.stored_fitness:.3f}",
-            f"{r.fitness:.3f}",
-            f"{100 * r.win_rate:.1f}% ({100 * r.win_rate_low:.1f}-{100 * r.win_rate_high:.1f})",
-            f"{r.mean_return:.3f}", f"{r.mean_allies_alive:.2f}", r.tags or "-",
+            str(r["cell"]), f"{r['movement_share']:.2f}, {r['ally_spread']:.2f}",
+            f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
+            f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r["tags"] or "-",
         )
     # stdout, not the stderr console: the table is the command's result.
     from rich.console import Console

@@ -35,7 +35,7 @@ def render(
     top: Optional[int] = typer.Option(None, help="Else: the K best elites."),
     seed: int = typer.Option(0, help="PRNG seed of the episode (the same for every elite)."),
     out: Optional[Path] = typer.Option(None, help="GIF directory; default RUN_DIR/gifs."),
-    fps: int = typer.Option(16, help="GIF frames per second."),
+    fps: int = typer.Option(20, help="GIF frames per second (4 frames per env step)."),
     overwrite: bool = typer.Option(False, help="Replace existing GIFs of these cells."),
 ) -> None:
     """Render one episode per elite as RUN_DIR/gifs/cell_<i>.gif, units by type and team,
@@ -94,10 +94,13 @@ def report(
     Example: qd report runs/evo
     """
     from playstyle_eval.report import write_report
+    from qd_core.repertoire import RepertoireError
 
     load_run_repertoire(run_dir)  # a clean error for a missing or damaged run
     try:
         path = write_report(Path(run_dir), out)
+    except RepertoireError as e:
+        raise CliError(str(e)) from None
     except OSError as e:
         raise CliError(f"cannot write the report: {e}") from None
     console.print(f"report written to {path}")

@@ -82,15 +82,13 @@ def stage_args(group, stage: str, options: dict[str, Any], preset: Path) -> list
     return args
 
 
-def _write_tags(path: Path, tags: dict[str, Any]) -> None:
+def _check_tags(tags: dict[str, Any], preset: Path) -> None:
     from playstyle_eval.tags import TagConfigError, TagThresholds
-    from qmix_rl.checkpoint import atomic_write_text
 
     try:
         TagThresholds.from_dict(tags)
     except TagConfigError as e:
-        raise CliError(f"preset [tags]: {e}") from None
-    atomic_write_text(path, "[tags]\n" + "".join(f"{k} = {v!r}\n" for k, v in tags.items()))
+        raise CliError(f"preset {preset}: [tags] {e}") from None
 
 
 def run(
@@ -146,12 +144,15 @@ def run(
             group.commands[stage].make_context(stage, list(args))
         except ClickException as e:
             raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
+    if data.get("tags"):
+        _check_tags(data["tags"], preset_path)
     out = prepare_out_dir(out, overwrite)
     from qmix_rl.checkpoint import atomic_write_text
 
     atomic_write_text(out / "preset.toml", text)
     if data.get("tags"):
-        _write_tags(out / "tags.toml", data["tags"])
+        atomic_write_text(out / "tags.toml", "[tags]\n" + "".join(
+            f"{k} = {v!r}\n" for k, v in data["tags"].items()))
     timings = []
     started = time.perf_counter()
     for i, (stage, args) in enumerate(plan, 1):

@@ -153,9 +153,19 @@ def write_reevaluation(table: pd.DataFrame, path: Path) -> Path:
     return Path(path)
 
 
+def win_rate_text(row) -> str:
+    """'84.8% (81.4-87.6)': a table row's win rate with its 95 % interval."""
+    return (f"{100 * row['win_rate']:.1f}% ({100 * row['win_rate_low']:.1f}-"
+            f"{100 * row['win_rate_high']:.1f})")
+
+
 def read_reevaluation(path: Path) -> pd.DataFrame:
     """The CSV `reevaluate` wrote, with empty tag lists as empty strings."""
-    table = pd.read_csv(path, keep_default_na=False)
+    try:
+        table = pd.read_csv(path, keep_default_na=False)
+    except (OSError, ValueError) as e:  # pandas' parser errors are ValueErrors
+        raise RepertoireError(f"{str(path)!r} is not a readable re-evaluation table: {e}; "
+                              f"re-create it with `qd reevaluate --overwrite`") from None
     missing = {"cell", "fitness", "win_rate", "tags"} - set(table.columns)
     if missing:
         raise RepertoireError(f"{str(path)!r} is not a re-evaluation table (missing "

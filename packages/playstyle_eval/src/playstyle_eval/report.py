@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Optional
 
-from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation, win_rate_text
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
 from qmix_rl.checkpoint import BUILTIN_PREFIX, atomic_write_text, resolve_policy_path
 
@@ -99,9 +99,7 @@ def _reevaluation_table(run_dir: Path) -> str:
     for r in table.to_dict("records"):
         cells = (
             r["cell"], f"{r['movement_share']:.2f}", f"{r['ally_spread']:.2f}",
-            f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}",
-            f"{100 * r['win_rate']:.1f}% ({100 * r['win_rate_low']:.1f}-"
-            f"{100 * r['win_rate_high']:.1f})",
+            f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
             f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r.get("episodes", ""),
         )
         out.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells))

@@ -45,10 +45,6 @@ import numpy as np
 
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, UnitTrace
 
-TAG_NAMES: tuple[str, ...] = (
-    "full_aggression", "mobile_ranged", "flanking_melee", "flanking_ranged",
-    "single_unit_tanking", "focus_fire", "retreat_reengage",
-)
 TAG_LABELS: dict[str, str] = {
     "full_aggression": "Full aggression",
     "mobile_ranged": "Mobile ranged units",
@@ -313,7 +309,7 @@ RULES: dict[str, Callable] = {
     "focus_fire": focus_fire,
     "retreat_reengage": retreat_reengage,
 }
-assert tuple(RULES) == TAG_NAMES
+TAG_NAMES: tuple[str, ...] = tuple(RULES)  # column order of every table
 
 
 def episode_traces(units: UnitTrace) -> EpisodeTrace:
