@@ -23,9 +23,10 @@ from qdax.core.emitters.standard_emitters import MixingEmitter
 
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
 from qmix_rl.rollout import Transitions
-from qmix_rl.train import gradient_updates
+from qmix_rl.train import episode_gradient_updates
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,13 @@ class EmitterConfig:
     buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
+    # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
+    # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
+    # compiles its own gradient step.
+    pack_shares: tuple[float, ...] = (0.5, 0.625, 0.75)
+
+    def __post_init__(self):
+        object.__setattr__(self, "pack_shares", tuple(self.pack_shares))  # JSON gives lists
 
     @property
     def batch_size(self) -> int:
@@ -78,6 +86,8 @@ class QmixPGEmitter(Emitter):
         self._nets = nets
         self._loss = loss
         self._example = example_segment
+        self._levels = packed_levels(cfg.minibatch_episodes, example_segment.valid.shape[0],
+                                     cfg.pack_shares)
         self._tx = optax.chain(
             optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate)
         )
@@ -100,8 +110,9 @@ class QmixPGEmitter(Emitter):
         """One PG offspring of `parent`; the parent is the fixed target network."""
         cfg = self._cfg
         minibatches = sample(buffer, key, (cfg.gradient_steps, cfg.minibatch_episodes))
-        trained, _, _ = gradient_updates(
-            parent, parent, self._tx.init(parent), minibatches, self._nets, self._loss, self._tx
+        trained, _, _, _ = episode_gradient_updates(
+            parent, parent, self._tx.init(parent), minibatches, self._nets, self._loss, self._tx,
+            self._levels,
         )
         return optax.incremental_update(trained, parent, cfg.tau)
 

@@ -18,8 +18,9 @@ import optax
 
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
-from qmix_rl.loss import qmix_loss, target_agent_q_values
+from qmix_rl.loss import agent_q_values, qmix_loss, target_agent_q_values
 from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.packing import PackLevel, fits, pack_episodes
 from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
 from qmix_rl.rollout import RolloutResult, greedy_rollout
 
@@ -77,6 +78,15 @@ def explore_actions(key, q, avail, eps):
     return jnp.where(jax.random.uniform(k_coin, greedy.shape) < eps, random, greedy)
 
 
+def gradient_step(params: TeamParams, target_params: TeamParams, opt_state, batch: Segment,
+                  target_q: jax.Array, nets: TeamNetworks, cfg_loss, tx):
+    """One optimiser step on the QMIX loss of `batch`; returns (params, opt_state, loss)."""
+    loss, grads = jax.value_and_grad(qmix_loss)(
+        params, target_params.mixer, target_q, batch, nets, cfg_loss)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+
 def gradient_updates(
     params: TeamParams,
     target_params: TeamParams,
@@ -87,19 +97,58 @@ def gradient_updates(
     tx: optax.GradientTransformation,
 ):
     """Gradient steps on G minibatches (G, B, ...) against one fixed target network.
-    Shared with the QD policy-gradient emitter. Returns (params, opt_state, losses (G,))."""
+    Returns (params, opt_state, losses (G,))."""
     target_q = target_agent_q_values(nets, target_params.agent, minibatches)
-    grad_fn = jax.value_and_grad(qmix_loss)
 
     def step(carry, inputs):
-        params, opt_state = carry
-        batch, tq = inputs
-        loss, grads = grad_fn(params, target_params.mixer, tq, batch, nets, cfg_loss)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), loss
+        (params, opt_state), (batch, tq) = carry, inputs
+        params, opt_state, loss = gradient_step(params, target_params, opt_state, batch, tq,
+                                                nets, cfg_loss, tx)
+        return (params, opt_state), loss
 
     (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), (minibatches, target_q))
     return params, opt_state, losses
+
+
+def episode_gradient_updates(
+    params: TeamParams,
+    target_params: TeamParams,
+    opt_state,
+    minibatches: Segment,
+    nets: TeamNetworks,
+    cfg_loss,
+    tx: optax.GradientTransformation,
+    levels: tuple[PackLevel, ...],
+):
+    """`gradient_updates` for minibatches of complete episodes (the QD emitter's): each step
+    packs its minibatch into the smallest of `levels` it fits (see packing.py), the same
+    TD terms on less GRU work. Returns (params, opt_state, losses (G,), level index (G,)),
+    index len(levels) meaning unpacked."""
+    if not levels:
+        params, opt_state, losses = gradient_updates(
+            params, target_params, opt_state, minibatches, nets, cfg_loss, tx)
+        return params, opt_state, losses, jnp.zeros_like(losses, jnp.int32)
+
+    def on(level: PackLevel | None):
+        def run(params, opt_state, batch):
+            if level is not None:
+                batch = pack_episodes(batch, level)
+            # Per step rather than batched over G: the packing differs per minibatch.
+            target_q = agent_q_values(nets, target_params.agent, batch)
+            return gradient_step(params, target_params, opt_state, batch, target_q, nets,
+                                 cfg_loss, tx)
+        return run
+
+    branches = [on(level) for level in levels] + [on(None)]
+
+    def step(carry, batch):
+        fit = jnp.stack([fits(batch, level) for level in levels] + [jnp.bool_(True)])
+        index = jnp.argmax(fit)  # the first (smallest) that fits; unpacked always does
+        params, opt_state, loss = jax.lax.switch(index, branches, *carry, batch)
+        return (params, opt_state), (loss, index)
+
+    (params, opt_state), (losses, index) = jax.lax.scan(step, (params, opt_state), minibatches)
+    return params, opt_state, losses, index
 
 
 def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) -> Pretrainer:
