@@ -3,9 +3,15 @@
 Default: the thesis' final configuration (2s3z, hidden 256, mixer 16/64, 16 scoring envs,
 batch 5 = 3 PG offspring x 10 gradient steps on 32-episode minibatches + 2 Iso+LineDD),
 seeded with random teams and a replay buffer of `--buffer-episodes` episodes. Compilation
-is reported separately and excluded from the rates.
+is reported separately and excluded from the rates. The process follows `qd evolve`'s order
+(compile, then allocate the run state), so its peak memory is the CLI's, checkpoints aside.
+
+Gradient steps pack the minibatch's episodes (qmix_rl.packing), so their cost follows episode
+lengths: random teams' episodes are short. `--replay-from RUN_DIR` fills the buffer with the
+episodes of an earlier run's `run_state.safetensors` (any network size) for a realistic mix.
 
     uv run python bench/evolve_throughput.py [--hidden-size 64] [--iterations 5]
+        [--replay-from runs/demo/evolve] [--no-packing] [--matmul-dtype bfloat16]
 """
 
 from __future__ import annotations
@@ -13,12 +19,49 @@ from __future__ import annotations
 import argparse
 import resource
 import time
+from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from safetensors import safe_open
 
 from qd_core.emitters import EmitterConfig, QmixPGEmitter
-from qd_core.evolve import EvolveConfig, initial_population, make_evolution
+from qd_core.evolve import EvolveConfig, compile_chunks, initial_population, make_evolution
+from qd_core.repertoire import RUN_STATE_FILE
 from qmix_rl.config import NetworkConfig
+from qmix_rl.memory import release_free_memory
+from qmix_rl.packing import fits, packed_levels
+from qmix_rl.replay import Segment, add, sample
+
+
+def replay_from(run_dir: Path, emitter_state, chunk: int = 250):
+    """The emitter state with its buffer holding another run's stored episodes, read a slice
+    at a time so that loading does not raise the peak memory this bench reports."""
+    prefix = "['emitter_state'].emitter_states[0].buffer."
+    pg = emitter_state.emitter_states[0]
+    # Overwrite the run's own (donated) buffer in place rather than allocate a second one.
+    buffer = pg.buffer._replace(position=jnp.int32(0), size=jnp.int32(0))
+    add_in_place = jax.jit(add, donate_argnums=0)
+    with safe_open(str(run_dir / RUN_STATE_FILE), framework="numpy") as f:
+        n = min(pg.buffer.capacity, int(f.get_tensor(prefix + "size")))
+        for start in range(0, n, chunk):
+            part = slice(start, min(start + chunk, n))
+            fields = {name: jnp.asarray(f.get_slice(prefix + "data." + name)[part])
+                      for name in Segment._fields if name != "hidden"}
+            hidden = jnp.zeros((part.stop - part.start, *pg.buffer.data.hidden.shape[1:]))
+            buffer = add_in_place(buffer, Segment(**fields, hidden=hidden))
+    return emitter_state.replace(
+        emitter_states=(pg.replace(buffer=buffer), *emitter_state.emitter_states[1:]))
+
+
+def level_usage(buffer, levels, batch: int, draws: int = 500) -> list[float]:
+    """Share of random minibatches that pack at each level (last: unpacked)."""
+    minibatches = sample(buffer, jax.random.PRNGKey(7), (draws, batch))
+    fit = jax.vmap(lambda b: jnp.stack([fits(b, lv) for lv in levels] + [jnp.bool_(True)]))(
+        minibatches)
+    chosen = np.asarray(jnp.argmax(fit, axis=1))
+    return [float(np.mean(chosen == i)) for i in range(len(levels) + 1)]
 
 
 def main() -> None:
@@ -31,6 +74,9 @@ def main() -> None:
     ap.add_argument("--minibatch-episodes", type=int, default=32)
     ap.add_argument("--buffer-episodes", type=int, default=4000)
     ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--replay-from", type=Path, default=None)
+    ap.add_argument("--no-packing", action="store_true")
+    ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
     a = ap.parse_args()
     cfg = EvolveConfig(
         num_envs=a.num_envs, random_init=5, chunk_iterations=a.iterations,
@@ -38,25 +84,37 @@ def main() -> None:
         emitter=EmitterConfig(pg_offspring=a.pg_offspring, ga_offspring=a.ga_offspring,
                               gradient_steps=a.gradient_steps,
                               minibatch_episodes=a.minibatch_episodes,
-                              buffer_episodes=a.buffer_episodes),
+                              buffer_episodes=a.buffer_episodes,
+                              pack_shares=() if a.no_packing else EmitterConfig.pack_shares,
+                              train_matmul_dtype=a.matmul_dtype),
     )
-    t0 = time.perf_counter()
     ev = make_evolution(cfg)
     population = initial_population(ev.nets, cfg.random_init, [], jax.random.PRNGKey(1))
-    repertoire, emitter_state, _ = jax.block_until_ready(ev.init(population, jax.random.PRNGKey(0)))
-    t_init = time.perf_counter() - t0
     key = jax.random.PRNGKey(2)
+    t0 = time.perf_counter()
+    shapes = jax.eval_shape(ev.init, population, jax.random.PRNGKey(0))
+    run_chunk = compile_chunks(ev, shapes[0], shapes[1], key)
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    repertoire, emitter_state, _ = jax.block_until_ready(ev.init(population, jax.random.PRNGKey(0)))
+    release_free_memory()
+    t_init = time.perf_counter() - t0
+    if a.replay_from:
+        emitter_state = replay_from(a.replay_from, emitter_state)
 
     t0 = time.perf_counter()
     repertoire, emitter_state, key, _ = jax.block_until_ready(
-        ev.run_iterations(repertoire, emitter_state, key, 1))
-    t_first = time.perf_counter() - t0  # compilation + one iteration
+        run_chunk(repertoire, emitter_state, key, 1))
+    t_first = time.perf_counter() - t0  # one iteration, warming up
 
     t0 = time.perf_counter()
     repertoire, emitter_state, key, m = jax.block_until_ready(
-        ev.run_iterations(repertoire, emitter_state, key, a.iterations))
+        run_chunk(repertoire, emitter_state, key, a.iterations))
     per_iteration = (time.perf_counter() - t0) / a.iterations
     rss_loop = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # the loop alone
+    buffer = emitter_state.emitter_states[0].buffer
+    levels = packed_levels(a.minibatch_episodes, ev.team_env.spec.max_steps, cfg.emitter.pack_shares)
+    usage = level_usage(buffer, levels, a.minibatch_episodes)
 
     # Where the time goes: the PG offspring alone, and scoring the whole batch alone.
     pg_state = emitter_state.emitter_states[0]
@@ -82,9 +140,17 @@ def main() -> None:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"config: hidden {a.hidden_size}, {a.num_envs} envs, batch {cfg.emitter.batch_size} "
           f"({a.pg_offspring} PG x {a.gradient_steps} steps x {a.minibatch_episodes} episodes), "
-          f"buffer {a.buffer_episodes} episodes; devices {jax.devices()}")
-    print(f"init (compile + score initial population): {t_init:.1f} s; first chunk "
-          f"(compile + 1 iteration): {t_first:.1f} s")
+          f"buffer {a.buffer_episodes} episodes, {a.matmul_dtype} matmuls, packing "
+          f"{'off' if a.no_packing else 'on'}; devices {jax.devices()}")
+    print(f"compile the chunk: {t_compile:.1f} s; init (compile + score initial population): "
+          f"{t_init:.1f} s; first iteration {t_first:.1f} s")
+    lengths = np.asarray(buffer.data.valid[: int(buffer.size)].sum(axis=1))
+    print(f"replay: {int(buffer.size)} episodes"
+          f"{f' from {a.replay_from}' if a.replay_from else ''}, mean length "
+          f"{lengths.mean():.1f} of {ev.team_env.spec.max_steps} steps")
+    print("minibatches packed at " + ", ".join(
+        f"{lv.lanes}x{lv.lane_steps} steps: {share:.0%}" for lv, share in zip(levels, usage))
+          + f", unpacked: {usage[-1]:.0%}")
     print(f"per iteration: {per_iteration:.2f} s  ->  {steps / per_iteration:,.0f} env steps/s "
           f"({steps:,} env steps per iteration, SPEC's count)")
     # (No GFLOP/s here: XLA's cost analysis counts a loop body once, which would understate it.)

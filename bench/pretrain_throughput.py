@@ -4,6 +4,7 @@ Default: the thesis configuration (2s3z, hidden 256, 16 envs x 128 steps, 8 grad
 batch 32, replay of 5000 segments). Compilation is excluded: two warm-up chunks first.
 
     uv run python bench/pretrain_throughput.py [--hidden-size 64 --gradient-steps 2] [--updates 5]
+        [--matmul-dtype bfloat16]
 """
 
 from __future__ import annotations
@@ -39,14 +40,15 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--buffer-size", type=int, default=5000)
     ap.add_argument("--updates", type=int, default=5)
+    ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
     a = ap.parse_args()
     cfg = PretrainConfig(
         scenario=a.scenario, num_envs=a.num_envs, gradient_steps=a.gradient_steps,
         batch_size=a.batch_size, buffer_size=a.buffer_size, learning_starts=0,
-        network=NetworkConfig(hidden_size=a.hidden_size),
+        network=NetworkConfig(hidden_size=a.hidden_size), train_matmul_dtype=a.matmul_dtype,
     )
     team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
     trainer = make_pretrainer(cfg, team_env, nets)
     state = trainer.init(jax.random.PRNGKey(0))
     for n in (2, 1):  # compile, then the steady-state call
@@ -70,7 +72,8 @@ def main() -> None:
     gflops = cfg.gradient_steps * 4 * fwd / grad_s / 1e9
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"config: {a.scenario}, hidden {h}, {cfg.num_envs} envs x {t} steps, "
-          f"{cfg.gradient_steps} gradient steps of batch {b}, buffer {cfg.buffer_size}")
+          f"{cfg.gradient_steps} gradient steps of batch {b}, buffer {cfg.buffer_size}, "
+          f"{a.matmul_dtype} matmuls")
     print(f"env steps/s (training loop): {cfg.steps_per_update / per_update:,.0f}")
     print(f"seconds per update: {per_update:.3f} (collect {collect_s:.3f}, "
           f"gradient steps {grad_s:.3f}, rest {per_update - collect_s - grad_s:.3f})")

@@ -96,3 +96,31 @@ def test_bundled_policy_loads_and_wins(team_env):
     stats = jax.jit(lambda p, k: greedy_rollout(policy.team_env, policy.nets, p, k, 64))(
         policy.params, jax.random.PRNGKey(123)).stats
     assert float(np.mean(stats.won)) > 0.5
+
+
+def test_streamed_safetensors_read_back_with_the_safetensors_package(tmp_path):
+    import ml_dtypes
+    from safetensors import safe_open
+    from safetensors.numpy import load_file
+
+    from qmix_rl.checkpoint import write_safetensors
+
+    rng = np.random.default_rng(0)
+    tensors = {
+        "obs": rng.standard_normal((3, 5, 7)).astype(np.float16),
+        "b/weights": rng.standard_normal((4, 9)).astype(np.float32),
+        "bf": rng.standard_normal(6).astype(ml_dtypes.bfloat16),
+        "flags": rng.random((2, 3)) < 0.5,
+        "ids": np.arange(5, dtype=np.int32)[::2],  # not contiguous
+        "empty": np.zeros((0, 4), np.float32),
+        "scalar": np.uint32(7) * np.ones((), np.uint32),
+    }
+    path = tmp_path / "t.safetensors"
+    write_safetensors(str(path), tensors, {"info": "{\"a\": 1}"})
+    back = load_file(path)
+    assert back.keys() == tensors.keys()
+    for k, v in tensors.items():
+        assert back[k].dtype == v.dtype and back[k].shape == v.shape
+        assert back[k].tobytes() == v.copy(order="C").tobytes()
+    with safe_open(str(path), framework="numpy") as f:
+        assert f.metadata() == {"info": "{\"a\": 1}"}

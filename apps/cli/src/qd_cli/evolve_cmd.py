@@ -17,7 +17,8 @@ _FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_s
                     "line_sigma", "seed_policy", "random_init", "seed", "hidden_size",
                     "mixer_embed_dim", "mixer_hypernet_hidden",
                     "gradient_steps", "minibatch_episodes", "buffer_episodes", "learning_rate",
-                    "checkpoint_every", "chunk_iterations", "out", "overwrite")
+                    "checkpoint_every", "chunk_iterations", "packing", "matmul_dtype", "out",
+                    "overwrite")
 
 
 def _on_command_line(ctx: typer.Context, name: str) -> bool:
@@ -50,6 +51,12 @@ def evolve(
     minibatch_episodes: int = typer.Option(32, help="Episodes per PG minibatch."),
     buffer_episodes: int = typer.Option(4000, help="Replay capacity in episodes."),
     learning_rate: float = typer.Option(5e-5, help="Adam learning rate of the PG emitter."),
+    packing: bool = typer.Option(
+        True, help="Pack each PG minibatch's episodes back to back, skipping their padding "
+                   "(same gradients; --no-packing for GPUs, where long lanes cost latency)."),
+    matmul_dtype: str = typer.Option(
+        "float32", help="Input precision of the PG gradient steps' matmuls: float32 or "
+                        "bfloat16 (faster on CPUs with AVX512-BF16; scoring stays float32)."),
     seed: int = typer.Option(0, help="PRNG seed: same seed and options, same repertoire."),
     checkpoint_every: int = typer.Option(100, help="Iterations between resumable checkpoints."),
     chunk_iterations: int = typer.Option(10, help="Iterations per compiled call (progress)."),
@@ -117,6 +124,8 @@ def evolve(
                     gradient_steps=gradient_steps, minibatch_episodes=minibatch_episodes,
                     buffer_episodes=buffer_episodes, learning_rate=learning_rate,
                     iso_sigma=iso_sigma, line_sigma=line_sigma,
+                    train_matmul_dtype=matmul_dtype,
+                    **({} if packing else {"pack_shares": ()}),
                 ),
             )
             if random_init + len(seeds) == 0:

@@ -19,6 +19,9 @@ def pretrain(
     learning_rate: float = typer.Option(5e-5, help="RAdam learning rate."),
     buffer_size: int = typer.Option(5000, help="Replay capacity in 128-step segments."),
     target_update: str = typer.Option("soft", help="'soft' (tau 0.1 per update) or 'hard'."),
+    matmul_dtype: str = typer.Option(
+        "float32", help="Input precision of the gradient steps' matmuls: float32 or bfloat16 "
+                        "(faster on CPUs with AVX512-BF16; acting and tests stay float32)."),
     seed: int = typer.Option(0, help="PRNG seed: same seed and options, same policy."),
     test_every: float = typer.Option(0.05, help="Share of training between tests."),
     test_envs: int = typer.Option(512, help="Envs per test (one episode each)."),
@@ -39,7 +42,7 @@ def pretrain(
             scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
             test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
             learning_rate=learning_rate, buffer_size=buffer_size, target_update=target_update,
-            network=NetworkConfig(hidden_size=hidden_size),
+            network=NetworkConfig(hidden_size=hidden_size), train_matmul_dtype=matmul_dtype,
         )
         cfg.validate()
     except UnknownScenarioError as e:

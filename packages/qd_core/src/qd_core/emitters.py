@@ -24,7 +24,7 @@ from qdax.core.emitters.standard_emitters import MixingEmitter
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
-from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
+from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
 from qmix_rl.rollout import Transitions
 from qmix_rl.train import episode_gradient_updates
 
@@ -45,6 +45,7 @@ class EmitterConfig:
     # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
     # compiles its own gradient step.
     pack_shares: tuple[float, ...] = (0.5, 0.625, 0.75)
+    train_matmul_dtype: str = "float32"  # see qmix_rl's PretrainConfig
 
     def __post_init__(self):
         object.__setattr__(self, "pack_shares", tuple(self.pack_shares))  # JSON gives lists
@@ -101,7 +102,7 @@ class QmixPGEmitter(Emitter):
         return True  # every scored episode enters the replay buffer
 
     def init(self, key, repertoire, genotypes, fitnesses, descriptors, extra_scores):
-        buffer = init_buffer(self._example, self._cfg.buffer_episodes)
+        buffer = init_buffer(half_precision(self._example), self._cfg.buffer_episodes)
         state = QmixEmitterState(buffer=buffer)
         return self.state_update(state, repertoire, genotypes, fitnesses, descriptors,
                                  extra_scores)

@@ -18,8 +18,9 @@ from qdax.utils.metrics import default_qd_metrics
 from qd_core.emitters import EmitterConfig, episodes_to_segments, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team
-from qmix_rl.config import NetworkConfig, QmixLossConfig
+from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
 from qmix_rl.env import TeamEnv
+from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import Record, greedy_rollout
 
@@ -70,6 +71,9 @@ class EvolveConfig:
             raise ValueError(f"random_init cannot be negative, got {self.random_init}")
         if not 0 < e.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {e.tau}")
+        check_matmul_dtype(e.train_matmul_dtype)
+        if not all(0 < s < 1 for s in e.pack_shares):
+            raise ValueError(f"pack_shares must lie in (0, 1), got {list(e.pack_shares)}")
         if e.learning_rate <= 0 or e.iso_sigma < 0 or e.line_sigma < 0:
             raise ValueError("learning_rate must be positive and the GA sigmas non-negative")
         if e.pg_offspring and e.buffer_episodes < e.minibatch_episodes:
@@ -128,7 +132,7 @@ def make_evolution(cfg: EvolveConfig) -> Evolution:
 @lru_cache(maxsize=4)
 def _make_evolution(cfg: EvolveConfig) -> Evolution:
     team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
@@ -175,6 +179,15 @@ def _make_evolution(cfg: EvolveConfig) -> Evolution:
         return jax.lax.fori_loop(0, n, body, (repertoire, emitter_state, key, metrics))
 
     return Evolution(team_env, nets, init, run_iterations, jax.jit(scoring_function))
+
+
+def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
+    """`ev.run_iterations` compiled for states shaped like the arguments (arrays or
+    ShapeDtypeStructs). Compile it before the run state exists: the compiler's transient
+    gigabyte is then freed before the replay buffer is allocated, instead of adding to it."""
+    compiled = ev.run_iterations.lower(repertoire, emitter_state, key, 1).compile()
+    release_free_memory()
+    return compiled
 
 
 def initial_population(nets: TeamNetworks, random_init: int, seeds: Sequence[TeamParams],

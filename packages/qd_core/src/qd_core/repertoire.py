@@ -23,13 +23,12 @@ from typing import Any, Optional
 import jax
 import numpy as np
 from safetensors import SafetensorError, safe_open
-from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
-from safetensors.numpy import save_file as st_save_file
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
     atomic_write, atomic_write_bytes, params_to_tensors, save_policy, tensors_to_params,
+    write_safetensors,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
@@ -50,9 +49,10 @@ def _read(path: Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]
     if not path.is_file():
         raise RepertoireError(f"{kind} file {str(path)!r} does not exist")
     try:
-        tensors = st_load(path.read_bytes())
+        # Tensor by tensor from the mapped file, not via one bytes copy of the whole file.
         with safe_open(str(path), framework="numpy") as f:
             meta = f.metadata() or {}
+            tensors = {name: f.get_tensor(name) for name in f.keys()}
     except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
         raise RepertoireError(f"{str(path)!r} is not a readable {kind} file (damaged?): {e}") from None
     return tensors, meta
@@ -164,12 +164,12 @@ def _flat_with_names(tree: Any) -> dict[str, np.ndarray]:
 
 
 def save_run_state(path: Path, state: Any, info: dict) -> None:
-    """Write atomically, streaming the arrays to a temporary file: the replay buffer is
-    gigabytes at the thesis size, and building the file in memory first would double it."""
+    """Write atomically, streaming the arrays to a temporary file: the replay buffer is a
+    gigabyte at the thesis size, and building the file in memory first would double it."""
     meta = {"format": RUN_STATE_FORMAT, "format_version": str(FORMAT_VERSION),
             "package_version": __version__, "info": json.dumps(info)}
     tensors = _flat_with_names(state)
-    atomic_write(Path(path), lambda tmp: st_save_file(tensors, tmp, metadata=meta))
+    atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
 
 
 def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:

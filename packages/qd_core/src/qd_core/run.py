@@ -23,7 +23,9 @@ from typing import Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from qd_core.evolve import METRIC_NAMES, EvolveConfig, initial_population, make_evolution
+from qd_core.evolve import (
+    METRIC_NAMES, EvolveConfig, compile_chunks, initial_population, make_evolution,
+)
 from qd_core.plots import plot_curves, plot_heatmap
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, save_repertoire,
@@ -33,6 +35,7 @@ from qmix_rl.checkpoint import (
     CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint,
 )
 from qmix_rl.config import NetworkConfig
+from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamParams
 
 CONFIG_FILE = "config.json"
@@ -104,6 +107,7 @@ def run_evolution(
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape), x.dtype),
                            jax.eval_shape(ev.nets.init, key_shape))
         repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, one, key_shape)
+        run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
         template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
         state, info = load_run_state(out / RUN_STATE_FILE, template)
         repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))
@@ -112,7 +116,10 @@ def run_evolution(
     else:
         k_population, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
         population = initial_population(ev.nets, cfg.random_init, seeds, k_population)
+        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, population, k_init)
+        run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key)
         repertoire, emitter_state, m = ev.init(population, k_init)
+        release_free_memory()  # what compiling `init` freed
         iteration, wall_offset = 0, 0.0
         rows = [dict(iteration=0, env_steps=0, **{k: float(m[k]) for k in METRIC_NAMES},
                      wall_time=round(time.perf_counter() - start, 3))]
@@ -144,9 +151,7 @@ def run_evolution(
     while iteration < total:
         next_checkpoint = (iteration // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         n = min(cfg.chunk_iterations, next_checkpoint - iteration, total - iteration)
-        repertoire, emitter_state, key, metrics = ev.run_iterations(
-            repertoire, emitter_state, key, n
-        )
+        repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key, n)
         metrics = {k: np.asarray(v)[:n] for k, v in metrics.items()}
         now = wall()
         for i in range(n):

@@ -59,6 +59,42 @@ def atomic_write(path: Path, write: Callable[[str], None]) -> None:
         raise
 
 
+_SAFETENSORS_DTYPES = {
+    "float64": "F64", "float32": "F32", "float16": "F16", "bfloat16": "BF16", "int64": "I64",
+    "int32": "I32", "int16": "I16", "int8": "I8", "uint64": "U64", "uint32": "U32",
+    "uint16": "U16", "uint8": "U8", "bool": "BOOL",
+}
+
+
+def write_safetensors(path: str, tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+    """Write a safetensors file array by array, straight from each array's memory.
+
+    The safetensors package builds the whole file's bytes first, which doubles a
+    gigabyte-sized replay buffer at every checkpoint. The format is simple enough to stream:
+    a little-endian u64 header length, a JSON header (dtype, shape and byte range of each
+    tensor, plus string metadata) padded to 8 bytes, then the raw little-endian data."""
+    header: dict[str, Any] = {"__metadata__": metadata}
+    arrays, offset = [], 0
+    for name in sorted(tensors):
+        a = np.asarray(tensors[name])
+        if not a.flags.c_contiguous:  # (np.ascontiguousarray would turn scalars into 1-d)
+            a = a.copy(order="C")
+        if a.dtype.byteorder == ">":
+            a = a.astype(a.dtype.newbyteorder("<"))
+        header[name] = {"dtype": _SAFETENSORS_DTYPES[a.dtype.name], "shape": list(a.shape),
+                        "data_offsets": [offset, offset + a.nbytes]}
+        arrays.append(a)
+        offset += a.nbytes
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(len(text).to_bytes(8, "little"))
+        f.write(text)
+        for a in arrays:
+            if a.nbytes:
+                f.write(memoryview(a.reshape(-1).view(np.uint8)))
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
 

@@ -6,6 +6,15 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+def check_matmul_dtype(name: str) -> None:
+    if name not in MATMUL_DTYPES:
+        raise ValueError(f"train_matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, "
+                         f"got {name!r}")
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     """Sizes of the shared agent GRU network and the QMIX mixer (SPEC "Agent and mixer")."""
@@ -53,6 +62,9 @@ class PretrainConfig:
     test_every: float = 0.05  # share of training between tests
     test_envs: int = 512
     seed: int = 0
+    # Input precision of the gradient steps' matmuls: "bfloat16" runs them about 1.3x faster
+    # on CPUs with AVX512-BF16 (float32 accumulation; acting and tests stay float32).
+    train_matmul_dtype: str = "float32"
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: QmixLossConfig = field(default_factory=QmixLossConfig)
 
@@ -86,6 +98,7 @@ class PretrainConfig:
             raise ValueError(f"test_every is a share of training in (0, 1], got {self.test_every}")
         if self.learning_rate <= 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        check_matmul_dtype(self.train_matmul_dtype)
         if self.target_update not in ("soft", "hard"):
             raise ValueError(f"target_update must be 'soft' or 'hard', got {self.target_update!r}")
         if not 0 < self.tau <= 1:

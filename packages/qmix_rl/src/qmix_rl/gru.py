@@ -9,15 +9,25 @@ flax's GRUCell's (reset gate applied to the hidden-side candidate, bias on that 
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
+
+
+def _matmul(a, b, dtype):
+    """a @ b with inputs rounded to `dtype` (e.g. bfloat16, which the CPU multiplies about
+    1.7x faster) and float32 accumulation and result."""
+    if dtype == jnp.float32:
+        return a @ b
+    return jnp.matmul(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
 
 
 def _split(x, h):
     return x[..., :h], x[..., h : 2 * h], x[..., 2 * h :]
 
 
-def _forward(gates_x, h0, w_h, b_hn, keep):
+def _forward(gates_x, h0, w_h, b_hn, keep, dtype):
     """gates_x (T,B,3H) input-side pre-activations incl. biases; keep (T,B) 0 where an
     episode starts (the hidden state is zeroed before that step)."""
     size = h0.shape[-1]
@@ -25,7 +35,7 @@ def _forward(gates_x, h0, w_h, b_hn, keep):
     def step(h, inputs):
         gx, k = inputs
         hp = h * k[:, None]
-        gh = hp @ w_h
+        gh = _matmul(hp, w_h, dtype)
         gx_r, gx_z, gx_n = _split(gx, size)
         gh_r, gh_z, gh_n = _split(gh, size)
         r = jax.nn.sigmoid(gx_r + gh_r)
@@ -39,18 +49,19 @@ def _forward(gates_x, h0, w_h, b_hn, keep):
     return hs, (hp, r, z, n, u)
 
 
-@jax.custom_vjp
-def gru_sequence(gates_x, h0, w_h, b_hn, keep):
-    """Hidden states (T,B,H) of a GRU run over a sequence; see module docstring."""
-    return _forward(gates_x, h0, w_h, b_hn, keep)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(5,))
+def gru_sequence(gates_x, h0, w_h, b_hn, keep, dtype=jnp.float32):
+    """Hidden states (T,B,H) of a GRU run over a sequence; see module docstring. `dtype` is
+    the matmuls' input precision (static)."""
+    return _forward(gates_x, h0, w_h, b_hn, keep, dtype)[0]
 
 
-def _fwd(gates_x, h0, w_h, b_hn, keep):
-    hs, res = _forward(gates_x, h0, w_h, b_hn, keep)
+def _fwd(gates_x, h0, w_h, b_hn, keep, dtype):
+    hs, res = _forward(gates_x, h0, w_h, b_hn, keep, dtype)
     return hs, (res, w_h, keep)
 
 
-def _bwd(saved, d_hs):
+def _bwd(dtype, saved, d_hs):
     (hp, r, z, n, u), w_h, keep = saved
     w_t = w_h.T
 
@@ -65,7 +76,7 @@ def _bwd(saved, d_hs):
         d_az = d_z * z * (1.0 - z)
         d_gh = jnp.concatenate([d_ar, d_az, d_u], axis=-1)
         d_gx = jnp.concatenate([d_ar, d_az, d_an], axis=-1)
-        d_hp = d_h * z + d_gh @ w_t
+        d_hp = d_h * z + _matmul(d_gh, w_t, dtype)
         return d_hp * k[:, None], (d_gx, d_gh)
 
     d_h0, (d_gx, d_gh) = jax.lax.scan(
@@ -74,7 +85,7 @@ def _bwd(saved, d_hs):
     size = hp.shape[-1]
     flat_hp = hp.reshape(-1, size)
     flat_gh = d_gh.reshape(-1, 3 * size)
-    d_w = flat_hp.T @ flat_gh
+    d_w = _matmul(flat_hp.T, flat_gh, dtype)
     d_b = jnp.sum(flat_gh[:, 2 * size :], axis=0)
     return d_gx, d_h0, d_w, d_b, jnp.zeros_like(keep)
 

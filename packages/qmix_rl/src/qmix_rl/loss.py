@@ -16,9 +16,8 @@ def time_major(x: jax.Array) -> jax.Array:
 
 def agent_q_values(nets: TeamNetworks, agent_params, batch: Segment) -> jax.Array:
     """Q-values (T, B, N, A) of every agent at every step of a batch of segments."""
-    _, q = nets.agent_q(
-        agent_params, batch.hidden, time_major(batch.obs), time_major(batch.first)
-    )
+    obs = time_major(batch.obs).astype(jnp.float32)  # buffers may store float16
+    _, q = nets.agent_q(agent_params, batch.hidden, obs, time_major(batch.first), train=True)
     return q
 
 
@@ -49,7 +48,7 @@ def qmix_loss(
     Next actions come from the online network (double Q), their values from the target."""
     q = agent_q_values(nets, params.agent, batch)
     actions = time_major(batch.actions)
-    state = time_major(batch.state)
+    state = time_major(batch.state).astype(jnp.float32)
     chosen = jnp.take_along_axis(q, actions[..., None], axis=-1)[..., 0]  # (T, B, N)
     q_tot = nets.mix(params.mixer, chosen, state)  # (T, B)
 

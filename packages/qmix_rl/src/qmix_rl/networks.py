@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from functools import partial
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -25,19 +26,25 @@ class AgentQNetwork(nn.Module):
 
     hidden_size: int
     num_actions: int
+    # Input precision of the matmuls before the Q head (float32 accumulation either way);
+    # params are float32 whatever it is.
+    matmul_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, hidden: jax.Array, obs: jax.Array, resets: jax.Array):
         """hidden (B, H); obs (T, B, obs_size); resets (T, B) True where an episode starts,
         which zeroes the hidden state before that step. Returns (last hidden, q (T, B, A))."""
-        h_size = self.hidden_size
-        x = nn.relu(nn.Dense(h_size, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(obs))
-        gates_x = nn.Dense(3 * h_size, name="gru_input")(x)  # r, z, n input parts + biases
+        h_size, dtype = self.hidden_size, self.matmul_dtype
+        dense = partial(nn.Dense, dtype=None if dtype == jnp.float32 else dtype,
+                        dot_general=partial(jax.lax.dot_general,
+                                            preferred_element_type=jnp.float32))
+        x = nn.relu(dense(h_size, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(obs))
+        gates_x = dense(3 * h_size, name="gru_input")(x)  # r, z, n input parts + biases
         w_h = self.param("gru_hidden_kernel", nn.initializers.orthogonal(), (h_size, 3 * h_size))
         b_hn = self.param("gru_hidden_bias_n", nn.initializers.zeros_init(), (h_size,))
 
         keep = 1.0 - resets.astype(gates_x.dtype)
-        hs = gru_sequence(gates_x, hidden, w_h, b_hn, keep)
+        hs = gru_sequence(gates_x, hidden, w_h, b_hn, keep, dtype)
         hidden = hs[-1]
         q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0))(hs)
         return hidden, q
@@ -86,10 +93,14 @@ class TeamParams(NamedTuple):
 class TeamNetworks:
     """Builds and applies the two networks for one TeamSpec and NetworkConfig."""
 
-    def __init__(self, spec: TeamSpec, net: NetworkConfig):
+    def __init__(self, spec: TeamSpec, net: NetworkConfig, train_matmul_dtype: Any = "float32"):
         self.spec = spec
         self.net = net
         self.agent = AgentQNetwork(hidden_size=net.hidden_size, num_actions=spec.num_actions)
+        # Gradient steps may multiply in bfloat16; acting, scoring and evaluation never do,
+        # so a genotype's fitness does not depend on how fast it was trained.
+        self.train_matmul_dtype = jnp.dtype(train_matmul_dtype)
+        self.train_agent = self.agent.clone(matmul_dtype=self.train_matmul_dtype)
         self.mixer = Mixer(
             num_agents=spec.num_agents,
             embed_dim=net.mixer_embed_dim,
@@ -111,11 +122,12 @@ class TeamNetworks:
     def initial_hidden(self, batch_shape: tuple[int, ...]) -> jax.Array:
         return jnp.zeros((*batch_shape, self.spec.num_agents, self.net.hidden_size))
 
-    def agent_q(self, agent_params, hidden, obs, resets):
+    def agent_q(self, agent_params, hidden, obs, resets, train: bool = False):
         """Team-shaped wrapper: hidden (B, N, H), obs (T, B, N, D), resets (T, B).
-        Agents fold into the batch so all allies share one matmul."""
+        Agents fold into the batch so all allies share one matmul. `train`: in the
+        gradient steps' precision."""
         t, b, n, _ = obs.shape
-        h_last, q = self.agent.apply(
+        h_last, q = (self.train_agent if train else self.agent).apply(
             agent_params,
             hidden.reshape(b * n, -1),
             obs.reshape(t, b * n, -1),

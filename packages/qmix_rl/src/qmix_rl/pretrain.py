@@ -84,7 +84,7 @@ def run_pretraining(
     cfg.validate()
     out = Path(out)
     team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
     trainer = make_pretrainer(cfg, team_env, nets)
     atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
 

@@ -43,6 +43,15 @@ def init_buffer(example: Segment, capacity: int) -> ReplayBuffer:
     return ReplayBuffer(data=data, position=jnp.int32(0), size=jnp.int32(0))
 
 
+def half_precision(example: Segment) -> Segment:
+    """`example` with observations and world states in float16, to shape a buffer that holds
+    twice the episodes in the same memory (they are about 90 % of a stored step). SMAX's
+    features lie within +-50, where float16 keeps 11 significant bits (relative error under
+    5e-4); the networks read them back as float32."""
+    return example._replace(obs=example.obs.astype(jnp.float16),
+                            state=example.state.astype(jnp.float16))
+
+
 def add(buffer: ReplayBuffer, segments: Segment) -> ReplayBuffer:
     """Write a batch of segments (leading batch axis), overwriting the oldest."""
     n = segments.reward.shape[0]
