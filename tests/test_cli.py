@@ -18,6 +18,7 @@ TINY = ["--hidden-size", "32", "--num-envs", "8", "--test-envs", "16", "--test-e
         (["--total-steps", "lots"], "--total-steps must be a number"),
         (["--num-envs", "0"], "num_envs must be a positive integer"),
         (["--test-every", "2"], "test_every"),
+        (["--matmul-dtype", "float64"], "train_matmul_dtype must be one of float32, bfloat16"),
     ],
 )
 def test_bad_options_fail_cleanly(args, message, tmp_path):
@@ -59,6 +60,7 @@ def test_help_shows_an_example():
         (["--batch-size", "2", "--pg-offspring", "3"], "--batch-size (2) must be at least"),
         (["--random-init", "0"], "initial population is empty"),
         (["--total-steps", "100"], "less than one iteration"),
+        (["--matmul-dtype", "half"], "train_matmul_dtype must be one of float32, bfloat16"),
     ],
 )
 def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_path):

@@ -135,3 +135,16 @@ def test_gradient_steps_pack_when_they_can_and_match_unpacked_training(
     np.testing.assert_allclose(np.asarray(losses), np.asarray(plain_losses), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(p_packed), jax.tree.leaves(p_plain)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_pack_shares_are_checked_and_survive_a_json_round_trip():
+    import json
+
+    from qd_core.emitters import EmitterConfig
+    from qd_core.evolve import EvolveConfig
+
+    cfg = EvolveConfig(emitter=EmitterConfig(pack_shares=(0.5, 0.75)))
+    back = EvolveConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg and hash(back) == hash(cfg)  # a list would break the compile cache
+    with pytest.raises(ValueError, match=r"pack_shares must lie in \(0, 1\)"):
+        EvolveConfig(emitter=EmitterConfig(pack_shares=(0.5, 1.5))).validate()

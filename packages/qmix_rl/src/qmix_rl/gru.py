@@ -14,13 +14,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-
-def _matmul(a, b, dtype):
-    """a @ b with inputs rounded to `dtype` (e.g. bfloat16, which the CPU multiplies about
-    1.7x faster) and float32 accumulation and result."""
-    if dtype == jnp.float32:
-        return a @ b
-    return jnp.matmul(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+from qmix_rl.precision import product as _matmul
 
 
 def _split(x, h):

@@ -13,6 +13,7 @@ import numpy as np
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
 from qmix_rl.gru import gru_sequence
+from qmix_rl.precision import dense_dot_general
 
 
 class AgentQNetwork(nn.Module):
@@ -35,9 +36,8 @@ class AgentQNetwork(nn.Module):
         """hidden (B, H); obs (T, B, obs_size); resets (T, B) True where an episode starts,
         which zeroes the hidden state before that step. Returns (last hidden, q (T, B, A))."""
         h_size, dtype = self.hidden_size, self.matmul_dtype
-        dense = partial(nn.Dense, dtype=None if dtype == jnp.float32 else dtype,
-                        dot_general=partial(jax.lax.dot_general,
-                                            preferred_element_type=jnp.float32))
+        dense = nn.Dense if dtype == jnp.float32 else partial(
+            nn.Dense, dot_general=dense_dot_general(dtype))
         x = nn.relu(dense(h_size, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(obs))
         gates_x = dense(3 * h_size, name="gru_input")(x)  # r, z, n input parts + biases
         w_h = self.param("gru_hidden_kernel", nn.initializers.orthogonal(), (h_size, 3 * h_size))
