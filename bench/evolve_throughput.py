@@ -173,8 +173,17 @@ def main() -> None:
           + f", unpacked: {usage[-1]:.0%}")
     print(f"per iteration: {per_iteration:.2f} s  ->  {steps / per_iteration:,.0f} env steps/s "
           f"({steps:,} env steps per iteration, SPEC's count)")
-    # (No GFLOP/s here: XLA's cost analysis counts a loop body once, which would understate it.)
-    print(f"  PG offspring ({a.pg_offspring} x {a.gradient_steps} gradient steps): {t_pg:.2f} s")
+    # GFLOP/s from an analytic count (XLA's cost analysis counts a loop body once): agent-net
+    # matmuls over the steps of the shapes actually run, online forward + backward (3x) plus
+    # the target's forward (1x); the mixer is negligible.
+    spec, h = ev.team_env.spec, a.hidden_size
+    per_step = 2 * spec.num_agents * (spec.obs_size * h + 2 * h * 3 * h + h * spec.num_actions)
+    shapes = [lv.lanes * lv.lane_steps for lv in levels] + [a.minibatch_episodes * spec.max_steps]
+    steps_per_minibatch = sum(u * n for u, n in zip(usage, shapes))
+    flops = a.pg_offspring * a.gradient_steps * 4 * per_step * steps_per_minibatch
+    print(f"  PG offspring ({a.pg_offspring} x {a.gradient_steps} gradient steps): {t_pg:.2f} s, "
+          f"{flops / t_pg / 1e9:.0f} GFLOP/s on {steps_per_minibatch:,.0f} lane steps per "
+          f"minibatch (unpacked: {shapes[-1]:,})")
     print(f"  scoring {cfg.emitter.batch_size} x {a.num_envs} episodes: {t_score:.2f} s")
     print(f"  rest (GA, buffer insert, repertoire): {max(per_iteration - t_pg - t_score, 0):.2f} s")
     print(f"coverage after {a.iterations + 1} iterations: {float(m['coverage'][-1]):.0f}%")

@@ -181,13 +181,24 @@ def _make_evolution(cfg: EvolveConfig) -> Evolution:
     return Evolution(team_env, nets, init, run_iterations, jax.jit(scoring_function))
 
 
+_COMPILED_CHUNKS: dict = {}
+
+
 def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
     """`ev.run_iterations` compiled for states shaped like the arguments (arrays or
     ShapeDtypeStructs). Compile it before the run state exists: the compiler's transient
-    gigabyte is then freed before the replay buffer is allocated, instead of adding to it."""
-    compiled = ev.run_iterations.lower(repertoire, emitter_state, key, 1).compile()
-    release_free_memory()
-    return compiled
+    gigabyte is then freed before the replay buffer is allocated, instead of adding to it.
+    Kept per Evolution and shapes, like jit's own cache, so a process compiles once."""
+    leaves, treedef = jax.tree.flatten((repertoire, emitter_state, key))
+    signature = (ev, treedef, tuple((x.shape, jnp.dtype(x.dtype), getattr(x, "weak_type", False))
+                                    for x in leaves))
+    if signature not in _COMPILED_CHUNKS:
+        if len(_COMPILED_CHUNKS) >= 4:
+            _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
+        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(
+            repertoire, emitter_state, key, 1).compile()
+        release_free_memory()
+    return _COMPILED_CHUNKS[signature]
 
 
 def initial_population(nets: TeamNetworks, random_init: int, seeds: Sequence[TeamParams],
