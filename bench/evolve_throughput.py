@@ -73,7 +73,7 @@ def replay_from(run_dir: Path, emitter_state, chunk: int = 250):
         emitter_states=(pg.replace(buffer=buffer), *emitter_state.emitter_states[1:]))
 
 
-def level_usage(buffer, levels, batch: int, draws: int = 500) -> list[float]:
+def level_usage(buffer, levels, batch: int, draws: int = 100) -> list[float]:
     """Share of random minibatches that pack at each level (last: unpacked)."""
     minibatches = sample(buffer, jax.random.PRNGKey(7), (draws, batch))
     fit = jax.vmap(lambda b: jnp.stack([fits(b, lv) for lv in levels] + [jnp.bool_(True)]))(
@@ -168,9 +168,8 @@ def main() -> None:
     print(f"replay: {int(buffer.size)} episodes"
           f"{f' from {a.replay_from}' if a.replay_from else ''}, mean length "
           f"{lengths.mean():.1f} of {ev.team_env.spec.max_steps} steps")
-    print("minibatches packed at " + ", ".join(
-        f"{lv.lanes}x{lv.lane_steps} steps: {share:.0%}" for lv, share in zip(levels, usage))
-          + f", unpacked: {usage[-1]:.0%}")
+    packed = [f"{lv.lanes}x{lv.lane_steps} steps: {share:.0%}" for lv, share in zip(levels, usage)]
+    print("minibatches packed at " + ", ".join([*packed, f"unpacked: {usage[-1]:.0%}"]))
     print(f"per iteration: {per_iteration:.2f} s  ->  {steps / per_iteration:,.0f} env steps/s "
           f"({steps:,} env steps per iteration, SPEC's count)")
     # GFLOP/s from an analytic count (XLA's cost analysis counts a loop body once): agent-net

@@ -36,8 +36,8 @@ def packed_levels(batch_episodes: int, max_steps: int,
     lane_steps = 2 * max_steps + 1
     lanes = sorted({max(1, math.ceil(s * batch_episodes * max_steps / lane_steps))
                     for s in capacity_shares if 0 < s < 1})
-    return tuple(PackLevel(n, lane_steps) for n in lanes if n * lane_steps < batch_episodes
-                 * max_steps)
+    unpacked = batch_episodes * max_steps
+    return tuple(PackLevel(n, lane_steps) for n in lanes if n * lane_steps < unpacked)
 
 
 def episode_lengths(batch: Segment) -> jax.Array:
