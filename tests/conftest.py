@@ -47,6 +47,16 @@ def tiny_trained(tiny_pretrainer):
     return ts
 
 
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """The run directory of one complete, uninterrupted `run_pretraining(tiny_config())`."""
+    from qmix_rl.pretrain import run_pretraining
+
+    out = tmp_path_factory.mktemp("tiny_run")
+    run_pretraining(tiny_config(), out)
+    return out
+
+
 class _GridOf:
     """The fields of a QDax repertoire that `save_repertoire` reads."""
 

@@ -72,17 +72,12 @@ def test_public_policy_acts_in_a_raw_smax_loop(saved):
         obs, state, _, _, _ = env.step(jax.random.fold_in(key, t), state, actions)
 
 
-def test_same_seed_same_config_same_checkpoint(tmp_path):
-    cfg = tiny_config()
-    outs = []
-    for name in ("a", "b"):
-        out = tmp_path / name
-        out.mkdir()
-        run_pretraining(cfg, out)
-        outs.append(load_policy_checkpoint(out / POLICY_FILE))
-    a, b = (params_to_tensors(o.params) for o in outs)
+def test_same_seed_same_config_same_checkpoint(tiny_run, tmp_path):
+    run_pretraining(tiny_config(), tmp_path)
+    a, b = (params_to_tensors(load_policy_checkpoint(d / POLICY_FILE).params)
+            for d in (tiny_run, tmp_path))
     assert all(a[k].tobytes() == b[k].tobytes() for k in a)
-    curves = [(tmp_path / n / "learning_curve.csv").read_text().splitlines() for n in "ab"]
+    curves = [(d / "learning_curve.csv").read_text().splitlines() for d in (tiny_run, tmp_path)]
     strip = lambda lines: [",".join(l.split(",")[:4]) for l in lines]  # drop wall_time
     assert strip(curves[0]) == strip(curves[1])
 

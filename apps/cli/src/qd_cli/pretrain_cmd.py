@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -10,7 +11,14 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from qd_cli.common import CliError, console, parse_count, prepare_out_dir
 
 
+def _given_on_command_line(ctx: typer.Context, names) -> list[str]:
+    # By name: Typer ships its own copy of click, whose ParameterSource is another enum.
+    sources = ((n, ctx.get_parameter_source(n)) for n in names)
+    return [n for n, s in sources if s is not None and s.name == "COMMANDLINE"]
+
+
 def pretrain(
+    ctx: typer.Context,
     scenario: str = typer.Option("2s3z", help="SMAX scenario."),
     total_steps: str = typer.Option("1e7", help="Env steps to train for (e.g. 2e6)."),
     num_envs: int = typer.Option(16, help="Parallel training envs."),
@@ -27,32 +35,59 @@ def pretrain(
     test_envs: int = typer.Option(512, help="Envs per test (one episode each)."),
     out: Path = typer.Option(Path("runs/pretrain"), help="Run directory to write."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+    resume: Optional[Path] = typer.Option(
+        None, help="Continue the unfinished run in this directory from its last test, with "
+                   "the run's own config (no other option may be given)."),
 ) -> None:
     """Train a QMIX team and write policy.safetensors, config.json, learning_curve.csv/.png.
 
+    Until the run completes, train_state.safetensors holds what --resume continues from.
+
     Example: qd pretrain --total-steps 2e5 --hidden-size 64 --out runs/try
     """
+    from qmix_rl.checkpoint import CheckpointError
     from qmix_rl.config import NetworkConfig, PretrainConfig
     from qmix_rl.env import UnknownScenarioError
-    from qmix_rl.pretrain import POLICY_FILE, TrainingDiverged, run_pretraining
+    from qmix_rl.pretrain import (
+        POLICY_FILE, TRAIN_STATE_FILE, TrainingDiverged, read_run_config, run_pretraining,
+    )
 
     try:
-        steps = parse_count(total_steps, "--total-steps")
-        cfg = PretrainConfig(
-            scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
-            test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
-            learning_rate=learning_rate, buffer_size=buffer_size, target_update=target_update,
-            network=NetworkConfig(hidden_size=hidden_size), train_matmul_dtype=matmul_dtype,
-        )
+        if resume is not None:
+            given = _given_on_command_line(
+                ctx, [n for n in ctx.params if n != "resume"])
+            if given:
+                names = ", ".join("--" + n.replace("_", "-") for n in given)
+                raise CliError(f"{names} cannot be given with --resume: the run's own "
+                               f"config.json fixes every setting")
+            out = Path(resume)
+            cfg = read_run_config(out)
+            if not (out / TRAIN_STATE_FILE).is_file():
+                raise CliError(
+                    f"{out} has no {TRAIN_STATE_FILE} to resume from: the run finished (its "
+                    f"policy is {out / POLICY_FILE}) or never reached its first test")
+        else:
+            steps = parse_count(total_steps, "--total-steps")
+            cfg = PretrainConfig(
+                scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
+                test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
+                learning_rate=learning_rate, buffer_size=buffer_size,
+                target_update=target_update, network=NetworkConfig(hidden_size=hidden_size),
+                train_matmul_dtype=matmul_dtype,
+            )
         cfg.validate()
     except UnknownScenarioError as e:
         raise CliError(str(e)) from None
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
     except ValueError as e:
         raise CliError(f"bad option: {e}") from None
-    out = prepare_out_dir(out, overwrite)
+    if resume is None:
+        out = prepare_out_dir(out, overwrite)
     console.print(
-        f"pretraining on [bold]{scenario}[/]: {cfg.num_updates * cfg.steps_per_update:,} env steps, "
-        f"{num_envs} envs, hidden {hidden_size}; writing to {out}"
+        f"{'resuming' if resume else 'pretraining'} on [bold]{cfg.scenario}[/]: "
+        f"{cfg.num_updates * cfg.steps_per_update:,} env steps, {cfg.num_envs} envs, hidden "
+        f"{cfg.network.hidden_size}; writing to {out}"
     )
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
@@ -66,6 +101,10 @@ def pretrain(
 
         def on_progress(p):
             win = f"{100 * p.last_win_rate:.1f}%" if p.last_win_rate is not None else "-"
+            if p.resumed:  # start the bar (and its ETA) at the resumed point
+                bar.reset(task, completed=p.env_steps, rate=0.0, win=win)
+                console.print(f"resumed at {p.env_steps:,} env steps (last test win rate {win})")
+                return
             bar.update(task, completed=p.env_steps, rate=p.steps_per_second, win=win)
             if not console.is_terminal:  # a log file gets plain lines instead of a bar
                 console.print(
@@ -74,12 +113,13 @@ def pretrain(
                 )
 
         try:
-            summary = run_pretraining(cfg, out, on_progress)
-        except TrainingDiverged as e:
+            summary = run_pretraining(cfg, out, on_progress, resume=resume is not None)
+        except (TrainingDiverged, CheckpointError) as e:
             raise CliError(str(e)) from None
         except KeyboardInterrupt:
             bar.stop()
-            console.print(f"[yellow]interrupted[/]: the last good policy is {out / POLICY_FILE}")
+            console.print(f"[yellow]interrupted[/]: the last good policy is {out / POLICY_FILE}; "
+                          f"continue from the last test with `qd pretrain --resume {out}`")
             raise typer.Exit(code=130) from None
     final = summary["final"]
     console.print(

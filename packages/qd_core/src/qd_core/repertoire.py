@@ -27,8 +27,8 @@ from safetensors.numpy import save as st_save
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    atomic_write, atomic_write_bytes, params_to_tensors, save_policy, tensors_to_params,
-    write_safetensors,
+    CheckpointError, atomic_write_bytes, load_state, params_to_tensors, save_policy,
+    save_state, tensors_to_params,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
@@ -158,40 +158,14 @@ def export_elite(repertoire: Repertoire, cell: int, out: Path) -> Path:
 
 # --- run state --------------------------------------------------------------------------
 
-def _flat_with_names(tree: Any) -> dict[str, np.ndarray]:
-    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))[0]
-    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in leaves}
-
-
 def save_run_state(path: Path, state: Any, info: dict) -> None:
-    """Write atomically, streaming the arrays to a temporary file: the replay buffer is a
-    gigabyte at the thesis size, and building the file in memory first would double it."""
-    meta = {"format": RUN_STATE_FORMAT, "format_version": str(FORMAT_VERSION),
-            "package_version": __version__, "info": json.dumps(info)}
-    tensors = _flat_with_names(state)
-    atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
+    """Write atomically, streamed (see qmix_rl.checkpoint.save_state)."""
+    save_state(Path(path), state, RUN_STATE_FORMAT, FORMAT_VERSION, info)
 
 
 def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:
     """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from the file."""
-    tensors, meta = _read(Path(path), "run state")
-    _check_format(Path(path), meta, RUN_STATE_FORMAT)
-    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    leaves = []
-    for p, want in paths:
-        name = jax.tree_util.keystr(p)
-        got = tensors.get(name)
-        if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
-            raise RepertoireError(
-                f"{str(path)!r} does not match this run's config at {name} (expected "
-                f"{tuple(want.shape)} {want.dtype}, found "
-                f"{None if got is None else (got.shape, got.dtype)})"
-            )
-        leaves.append(got)
-    if len(tensors) != len(leaves):
-        raise RepertoireError(f"{str(path)!r} holds arrays this run does not have")
     try:
-        info = json.loads(meta["info"])
-    except (KeyError, json.JSONDecodeError) as e:
-        raise RepertoireError(f"{str(path)!r} has damaged metadata: {e}") from None
-    return jax.tree_util.tree_unflatten(treedef, leaves), info
+        return load_state(Path(path), template, RUN_STATE_FORMAT, FORMAT_VERSION)
+    except CheckpointError as e:
+        raise RepertoireError(str(e)) from None

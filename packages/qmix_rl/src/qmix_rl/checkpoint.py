@@ -1,8 +1,13 @@
-"""Policy checkpoints: one safetensors file, tensors plus JSON metadata. No pickle anywhere.
+"""Policy checkpoints and resumable run states: safetensors files, tensors plus JSON
+metadata. No pickle anywhere.
 
-Metadata: format name and version, package version, scenario, TeamSpec sizes, NetworkConfig
-and the full training config. Loading rebuilds the expected parameter tree from the
-metadata and checks every tensor's name, shape and dtype against it.
+Policy metadata: format name and version, package version, scenario, TeamSpec sizes,
+NetworkConfig and the full training config. Loading rebuilds the expected parameter tree from
+the metadata and checks every tensor's name, shape and dtype against it.
+
+A run state (`save_state` / `load_state`) is any pytree of arrays stored under its pytree
+paths, with a JSON `info` dict in the metadata; loading fills a template of the expected
+shapes, so a file from another config is refused rather than half-used.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
@@ -249,3 +254,61 @@ def load_policy_checkpoint(
     return PolicyCheckpoint(
         tensors_to_params(tensors), spec, net, config, extra, meta.get("package_version"), path
     )
+
+
+# --- run states ---------------------------------------------------------------------------
+
+def _flat_with_names(tree: Any) -> dict[str, np.ndarray]:
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))[0]
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in leaves}
+
+
+def save_state(path: Path, state: Any, fmt: str, version: int, info: dict) -> None:
+    """Write the pytree `state` and the JSON-able `info` atomically, streaming the arrays to
+    the temporary file: replay buffers are gigabytes at the thesis sizes, and building the
+    file in memory first would double them."""
+    meta = {"format": fmt, "format_version": str(version), "package_version": __version__,
+            "info": json.dumps(info)}
+    tensors = _flat_with_names(state)
+    atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
+
+
+def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, dict]:
+    """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from a `save_state` file;
+    returns (state, info). Raises CheckpointError naming what does not fit."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"run state file {str(path)!r} does not exist")
+    try:
+        # Tensor by tensor from the mapped file, not via one bytes copy of the whole file.
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+            tensors = {name: f.get_tensor(name) for name in f.keys()}
+    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{str(path)!r} is not a readable run state (damaged?): {e}") from None
+    if meta.get("format") != fmt:
+        raise CheckpointError(f"{str(path)!r} is not a {fmt} file (format {meta.get('format')!r})")
+    if meta.get("format_version") != str(version):
+        raise CheckpointError(
+            f"{str(path)!r} has format version {meta.get('format_version')}; this version "
+            f"reads {version}"
+        )
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for p, want in paths:
+        name = jax.tree_util.keystr(p)
+        got = tensors.get(name)
+        if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
+            raise CheckpointError(
+                f"{str(path)!r} does not match this run's config at {name} (expected "
+                f"{tuple(want.shape)} {want.dtype}, found "
+                f"{None if got is None else (got.shape, got.dtype)})"
+            )
+        leaves.append(got)
+    if len(tensors) != len(leaves):
+        raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")
+    try:
+        info = json.loads(meta["info"])
+    except (KeyError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{str(path)!r} has damaged metadata: {e}") from None
+    return jax.tree_util.tree_unflatten(treedef, leaves), info

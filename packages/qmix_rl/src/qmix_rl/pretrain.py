@@ -1,10 +1,16 @@
 """The pretraining run: chunks of compiled updates, tests, and the files a run leaves.
 
 Files in the run directory (all written atomically):
-  policy.safetensors   the last good policy (see checkpoint.py), rewritten after every chunk
-  config.json          the resolved PretrainConfig
-  learning_curve.csv   env_steps, test_return, test_win_rate, loss, wall_time
-  learning_curve.png   test return and win rate against env steps
+  policy.safetensors       the last good policy (see checkpoint.py), rewritten after every chunk
+  config.json              the resolved PretrainConfig
+  learning_curve.csv       env_steps, test_return, test_win_rate, loss, wall_time
+  learning_curve.png       test return and win rate against env steps
+  train_state.safetensors  while the run is unfinished: the whole training state at the last
+                           test (params, target, optimiser, replay buffer, envs, PRNG key),
+                           to resume from; removed when the run completes
+
+Resuming replays the same PRNG stream from the saved state, so a killed and resumed run ends
+with the same policy and learning curve (wall times aside) as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -21,7 +27,8 @@ import jax
 import numpy as np
 
 from qmix_rl.checkpoint import (
-    atomic_write_bytes, atomic_write_csv, atomic_write_text, save_policy,
+    CheckpointError, atomic_write_bytes, atomic_write_csv, atomic_write_text, load_state,
+    save_policy, save_state,
 )
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
@@ -29,6 +36,10 @@ from qmix_rl.networks import TeamNetworks
 from qmix_rl.train import make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
+CONFIG_FILE = "config.json"
+TRAIN_STATE_FILE = "train_state.safetensors"
+TRAIN_STATE_FORMAT = "qmix_rl.train_state"
+TRAIN_STATE_VERSION = 1
 CURVE_COLUMNS = ("env_steps", "test_return", "test_win_rate", "loss", "wall_time")
 
 
@@ -44,6 +55,7 @@ class Progress:
     last_win_rate: Optional[float]
     last_return: Optional[float]
     loss: Optional[float]
+    resumed: bool = False  # the one report made on resuming, before any training
 
 
 def write_learning_curve(out: Path, rows: list[dict]) -> None:
@@ -73,30 +85,62 @@ def plot_learning_curve(out: Path, rows: list[dict], title: str) -> None:
     atomic_write_bytes(out / "learning_curve.png", buf.getvalue())
 
 
+def read_run_config(out: Path) -> PretrainConfig:
+    """The config of the pretraining run in `out`, for resuming it."""
+    path = Path(out) / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{str(out)!r} is not a pretraining run directory (no {CONFIG_FILE})")
+    try:
+        return PretrainConfig.from_dict(json.loads(path.read_text()))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{str(path)!r} is damaged: {e}") from None
+
+
 def run_pretraining(
     cfg: PretrainConfig,
     out: Path,
     on_progress: Callable[[Progress], None] = lambda p: None,
     progress_chunks_per_test: int = 5,
+    resume: bool = False,
 ) -> dict:
     """Train, test every `cfg.test_every` of training on `cfg.test_envs` envs, write the
-    files above into `out` (which must exist). Returns a summary dict."""
+    files above into `out` (which must exist). With `resume`, continue the unfinished run
+    in `out` from its train_state.safetensors (`cfg` must be the run's own, see
+    `read_run_config`). Returns a summary dict. Raises KeyboardInterrupt through, with the
+    last policy and train state intact; CheckpointError for a state that cannot resume."""
     cfg.validate()
     out = Path(out)
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
     trainer = make_pretrainer(cfg, team_env, nets)
-    atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
 
     key = jax.random.PRNGKey(cfg.seed)
     k_init, k_test = jax.random.split(key)
-    state = trainer.init(k_init)
-    rows: list[dict] = []
     start = time.perf_counter()
     total_updates = cfg.num_updates
     per_test = cfg.updates_per_test
     per_chunk = max(1, per_test // max(1, progress_chunks_per_test))
-    last_test: Optional[dict] = None
+    if resume:
+        state_path = out / TRAIN_STATE_FILE
+        if not state_path.is_file():
+            raise CheckpointError(
+                f"{str(out)!r} has no {TRAIN_STATE_FILE} to resume from: the run finished "
+                f"(its policy is {out / POLICY_FILE}) or never reached its first test")
+        state, info = load_state(state_path, jax.eval_shape(trainer.init, k_init),
+                                 TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
+        if info.get("config") != cfg.to_dict():
+            raise CheckpointError(
+                f"{str(state_path)!r} was written by another config than {out / CONFIG_FILE} "
+                f"holds; was config.json edited? Start a new run instead")
+        state = jax.device_put(state)  # device arrays, so that run_updates can donate them
+        rows, done_updates, wall_offset = info["rows"], info["done_updates"], info["wall_time"]
+    else:
+        atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
+        state = trainer.init(k_init)
+        rows, done_updates, wall_offset = [], 0, 0.0
+
+    def wall() -> float:
+        return round(wall_offset + time.perf_counter() - start, 3)
 
     def test(env_steps: int, loss: float) -> dict:
         # Every test uses its own fixed key, independent of training, so that two policies
@@ -107,7 +151,7 @@ def run_pretraining(
             test_return=float(np.mean(stats.episode_return)),
             test_win_rate=float(np.mean(stats.won)),
             loss=loss,
-            wall_time=round(time.perf_counter() - start, 3),
+            wall_time=wall(),
         )
         rows.append(row)
         write_learning_curve(out, rows)
@@ -119,11 +163,24 @@ def run_pretraining(
             extra={"env_steps": int(state.env_steps), "learning_curve": rows[-1:]},
         )
 
-    last_test = test(0, float("nan"))
-    checkpoint()
-    done_updates = 0
+    def save_train_state() -> None:
+        # Only at tests: there the loss average restarts, so the state is all there is.
+        # (A few seconds for the thesis' 2 GB replay buffer, 21 times per run.)
+        save_state(out / TRAIN_STATE_FILE, state, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION,
+                   {"config": cfg.to_dict(), "rows": rows, "done_updates": done_updates,
+                    "wall_time": wall()})
+
+    if not resume:
+        test(0, float("nan"))
+        checkpoint()
+        save_train_state()
+    last_test = rows[-1]
+    total_steps = total_updates * cfg.steps_per_update
+    if resume:
+        on_progress(Progress(int(state.env_steps), total_steps, 0.0, last_test["test_win_rate"],
+                             last_test["test_return"], None, resumed=True))
     loss_sum, loss_n = 0.0, 0
-    rate_t, rate_steps = time.perf_counter(), 0
+    rate_t, rate_steps = time.perf_counter(), int(state.env_steps)
     while done_updates < total_updates:
         next_test = min(total_updates, (done_updates // per_test + 1) * per_test)
         n = min(per_chunk, next_test - done_updates)
@@ -146,15 +203,18 @@ def run_pretraining(
             last_test = test(env_steps, loss_sum / loss_n if loss_n else float("nan"))
             loss_sum, loss_n = 0.0, 0
             checkpoint()
+            if done_updates < total_updates:
+                save_train_state()
         now = time.perf_counter()
         rate = (env_steps - rate_steps) / max(now - rate_t, 1e-9)
         rate_t, rate_steps = now, env_steps
-        on_progress(Progress(env_steps, total_updates * cfg.steps_per_update, rate,
-                             last_test["test_win_rate"], last_test["test_return"], chunk_loss))
+        on_progress(Progress(env_steps, total_steps, rate, last_test["test_win_rate"],
+                             last_test["test_return"], chunk_loss))
     plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
-    wall = time.perf_counter() - start
+    # The policy and curve are final; the state (GBs at the thesis size) has no further use.
+    (out / TRAIN_STATE_FILE).unlink(missing_ok=True)
     return dict(
-        env_steps=int(state.env_steps), wall_time=wall, final=rows[-1],
+        env_steps=int(state.env_steps), wall_time=wall(), final=rows[-1],
         mean_last3_win_rate=float(np.mean([r["test_win_rate"] for r in rows[-3:]])),
         policy=str(out / POLICY_FILE),
     )
