@@ -1,7 +1,8 @@
 """Env steps/s and peak memory of the pretraining loop (collection + replay + updates).
 
 Default: the thesis configuration (2s3z, hidden 256, 16 envs x 128 steps, 8 gradient steps of
-batch 32, replay of 5000 segments). Compilation is excluded: two warm-up chunks first.
+batch 32, replay of 5000 segments). Compilation is excluded: two warm-up chunks first. Also
+times one save of the resumable train state (`qd pretrain` writes it at every test).
 
     uv run python bench/pretrain_throughput.py [--hidden-size 64 --gradient-steps 2] [--updates 5]
         [--matmul-dtype bfloat16]
@@ -11,15 +12,20 @@ from __future__ import annotations
 
 import argparse
 import resource
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 
+from qmix_rl.checkpoint import save_state
 from qmix_rl.config import NetworkConfig, PretrainConfig
+from qmix_rl.pretrain import TRAIN_STATE_FILE, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import sample
-from qmix_rl.train import gradient_updates, make_optimizer, make_pretrainer
+from qmix_rl.memory import release_free_memory
+from qmix_rl.train import compile_updates, gradient_updates, make_optimizer, make_pretrainer
 
 
 def timed(fn, *args, repeat=3):
@@ -50,12 +56,15 @@ def main() -> None:
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
     trainer = make_pretrainer(cfg, team_env, nets)
+    # As `qd pretrain` does: compile before the replay buffer exists.
+    run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
     state = trainer.init(jax.random.PRNGKey(0))
-    for n in (2, 1):  # compile, then the steady-state call
-        state, _ = trainer.run_updates(state, n)
+    release_free_memory()
+    for n in (2, 1):  # warm-up, then the steady-state call
+        state, _ = run_updates(state, n)
     jax.block_until_ready(state)
     start = time.perf_counter()
-    state, _ = trainer.run_updates(state, a.updates)
+    state, _ = run_updates(state, a.updates)
     jax.block_until_ready(state)
     per_update = (time.perf_counter() - start) / a.updates
 
@@ -79,6 +88,16 @@ def main() -> None:
           f"gradient steps {grad_s:.3f}, rest {per_update - collect_s - grad_s:.3f})")
     print(f"gradient-step agent-net GFLOP/s: {gflops:.1f}")
     print(f"peak resident memory: {peak_gib:.2f} GiB")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / TRAIN_STATE_FILE
+        start = time.perf_counter()
+        save_state(path, state, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, {})
+        save_s = time.perf_counter() - start
+        size_gib = path.stat().st_size / 2**30
+    peak_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"train state save: {save_s:.2f} s for {size_gib:.2f} GiB "
+          f"(peak resident after it: {peak_after:.2f} GiB)")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from qd_cli.main import app
 
 runner = CliRunner()
 TINY = ["--hidden-size", "32", "--num-envs", "8", "--test-envs", "16", "--test-every", "0.5",
-        "--gradient-steps", "1"]
+        "--gradient-steps", "1", "--buffer-size", "64"]
 
 
 @pytest.mark.parametrize(

@@ -96,11 +96,7 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     assert result.exit_code == 2 and "re-evaluation table" in result.output
 
 
-def test_run_pipeline_end_to_end(tmp_path):
-    """A tiny preset through every stage: pretrain -> evolve seeded with it -> reevaluate ->
-    render -> report, as `qd run` does for the demo."""
-    preset = tmp_path / "tiny.toml"
-    preset.write_text("""
+TINY_PRESET = """
 [pretrain]
 total_steps = 2048
 hidden_size = 32
@@ -108,10 +104,11 @@ num_envs = 8
 test_envs = 16
 test_every = 0.5
 gradient_steps = 1
+buffer_size = 64
 
 [evolve]
 seed_policy = ["pretrain"]
-total_steps = 1600
+total_steps = 3200
 num_envs = 2
 batch_size = 4
 pg_offspring = 2
@@ -131,9 +128,24 @@ top = 1
 
 [tags]
 focus_min_share = 0.6
-""")
-    out = tmp_path / "demo"
+"""
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """A tiny preset (evolve: 4 iterations in 2 chunks) through every stage, uninterrupted."""
+    tmp = tmp_path_factory.mktemp("pipeline")
+    preset = tmp / "tiny.toml"
+    preset.write_text(TINY_PRESET)
+    out = tmp / "demo"
     result = invoke("run", "--preset", preset, "--out", out)
+    return preset, out, result
+
+
+def test_run_pipeline_end_to_end(pipeline):
+    """pretrain -> evolve seeded with it -> reevaluate -> render -> report, as `qd run` does
+    for the demo."""
+    preset, out, result = pipeline
     assert result.exit_code == 0, result.output
     assert (out / "pretrain" / "policy.safetensors").is_file()
     config = json.loads((out / "evolve" / "config.json").read_text())
@@ -147,6 +159,53 @@ focus_min_share = 0.6
     assert "focus_min_share = 0.6" in (out / "tags.toml").read_text()
     again = invoke("run", "--preset", preset, "--out", out)
     assert again.exit_code == 2 and "--overwrite" in again.output
+
+
+def test_an_interrupted_pipeline_resumes_to_the_uninterrupted_result(
+        pipeline, monkeypatch, tmp_path):
+    import qd_core.run as run_module
+    from safetensors.numpy import load_file
+
+    preset, reference, _ = pipeline
+    real = run_module.compile_chunks
+
+    def compile_chunks(*args):
+        chunk, calls = real(*args), []
+
+        def run_chunk(*a):
+            calls.append(1)
+            if len(calls) == 2:  # Ctrl-C in evolve's second chunk, after its first checkpoint
+                raise KeyboardInterrupt
+            return chunk(*a)
+        return run_chunk
+
+    monkeypatch.setattr(run_module, "compile_chunks", compile_chunks)
+    out = tmp_path / "demo"
+    stopped = invoke("run", "--preset", preset, "--out", out)
+    assert stopped.exit_code == 130, stopped.output
+    assert f"qd run --resume {out}" in stopped.output
+    assert not (out / "evolve" / "reevaluation.csv").exists()
+    monkeypatch.undo()
+
+    refused = invoke("run", "--resume", out, "--preset", "demo")
+    assert refused.exit_code == 2 and "--preset cannot be given with --resume" in refused.output
+    lost = invoke("run", "--resume", tmp_path / "nowhere")
+    assert lost.exit_code == 2 and "not a `qd run` directory" in lost.output
+
+    resumed = invoke("run", "--resume", out)
+    assert resumed.exit_code == 0, resumed.output
+    assert "this stage complete, kept" in resumed.output  # pretrain
+    assert "this stage resumes from its last checkpoint" in resumed.output  # evolve
+    want, got = (load_file(str(d / "evolve" / "repertoire.safetensors")) for d in (reference, out))
+    assert want.keys() == got.keys()
+    assert all((want[k] == got[k]).all() for k in want)
+    csv = lambda d: (d / "evolve" / "reevaluation.csv").read_text()
+    assert csv(out) == csv(reference)
+    assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1
+    # Once complete, resuming again redoes only the seconds-long stages.
+    again = invoke("run", "--resume", out)
+    assert again.exit_code == 0, again.output
+    assert "resuming" in again.output and csv(out) == csv(reference)
 
 
 def test_run_refuses_a_bad_preset_before_starting(tmp_path):

@@ -17,23 +17,23 @@ from qmix_rl.pretrain import (
 
 
 def sabotage(monkeypatch, on_call, at: int = 2):
-    """Wrap the real trainer so that its chunk number `at` misbehaves."""
-    real = pretrain_module.make_pretrainer
+    """Wrap the real compiled updates so that chunk number `at` misbehaves."""
+    real = pretrain_module.compile_updates
 
-    def make(*args, **kwargs):
-        trainer = real(*args, **kwargs)
+    def compile_updates(trainer, template):
+        compiled = real(trainer, template)
         calls = []
 
         def run_updates(state, n):
             calls.append(n)
-            state, metrics = trainer.run_updates(state, n)
+            state, metrics = compiled(state, n)
             if len(calls) == at:
                 return on_call(state, metrics)
             return state, metrics
 
-        return trainer._replace(run_updates=run_updates)
+        return run_updates
 
-    monkeypatch.setattr(pretrain_module, "make_pretrainer", make)
+    monkeypatch.setattr(pretrain_module, "compile_updates", compile_updates)
 
 
 def test_nan_loss_stops_with_a_clear_error_and_keeps_the_policy(monkeypatch, tmp_path):
@@ -79,7 +79,8 @@ def test_an_interrupted_and_resumed_run_ends_like_an_uninterrupted_one(
 
 
 CLI_RUN = ["pretrain", "--hidden-size", "32", "--num-envs", "8", "--test-envs", "16",
-           "--gradient-steps", "1", "--total-steps", "4096", "--test-every", "0.5"]
+           "--buffer-size", "64", "--gradient-steps", "1", "--total-steps", "4096",
+           "--test-every", "0.5"]
 
 
 def test_ctrl_c_keeps_the_policy_says_where_and_resumes(monkeypatch, tmp_path):

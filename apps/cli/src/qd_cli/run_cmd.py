@@ -9,6 +9,11 @@ after an evolve. Bundled presets live in `qd_cli/presets/`; `--show-preset` prin
 
 Layout of --out: preset.toml (the preset used), pretrain/, evolve/ (with reevaluation.csv
 and gifs/), tags.toml when the preset sets tags, and report.html.
+
+`qd run --resume DIR` continues a pipeline from DIR's own preset.toml: a finished pretraining
+is kept, an unfinished pretrain or evolve continues from its last checkpoint (`--resume` of
+that command, so the result is the uninterrupted one), one that never checkpointed starts
+over, and the stages after evolve, which take seconds to minutes, are redone.
 """
 
 from __future__ import annotations
@@ -91,13 +96,42 @@ def _check_tags(tags: dict[str, Any], preset: Path) -> None:
         raise CliError(f"preset {preset}: [tags] {e}") from None
 
 
+def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]], str]:
+    """How stage `stage` (planned as `args`) continues in the run directory `out`: its new
+    command line (None: keep what is there) and what that means, for the log."""
+    from qd_core.repertoire import RUN_STATE_FILE
+    from qmix_rl.pretrain import POLICY_FILE, TRAIN_STATE_FILE
+
+    if stage == "pretrain":
+        d = out / "pretrain"
+        if (d / TRAIN_STATE_FILE).is_file():
+            return ["--resume", str(d)], "resumes from its last test"
+        # learning_curve.png is drawn once, when the run completes.
+        if (d / POLICY_FILE).is_file() and (d / "learning_curve.png").is_file():
+            return None, "complete, kept"
+        return [*args, "--overwrite"], "starts over (it stopped before its first test)"
+    if stage == "evolve":
+        d = out / "evolve"
+        if (d / RUN_STATE_FILE).is_file():
+            return ["--resume", str(d)], "resumes from its last checkpoint"
+        return [*args, "--overwrite"], "starts over (it stopped before its first checkpoint)"
+    if stage in ("reevaluate", "render"):
+        return [*args, "--overwrite"], "redone"
+    return args, "redone"
+
+
 def run(
+    ctx: typer.Context,
     preset: str = typer.Option("demo", help="Bundled preset (demo, thesis) or a TOML file."),
     out: Optional[Path] = typer.Option(
         None, help="Directory for every stage's files; default runs/<preset name>."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
     show_preset: Optional[str] = typer.Option(
         None, help="Print this preset's file (to copy and edit) and exit."),
+    resume: Optional[Path] = typer.Option(
+        None, help="Continue the interrupted pipeline in this directory, with its own "
+                   "preset.toml: finished stages are kept, pretrain and evolve resume from "
+                   "their last checkpoint."),
 ) -> None:
     """Run the whole job: pretrain -> evolve (seeded) -> reevaluate -> render -> report.
 
@@ -109,9 +143,24 @@ def run(
     from qd_cli.main import app
 
     group = typer.main.get_command(app)
-    preset_path = resolve_preset(preset)
+    if resume is not None:
+        given = [n for n in ("preset", "out", "overwrite")
+                 if (src := ctx.get_parameter_source(n)) is not None
+                 and src.name == "COMMANDLINE"]
+        if given:
+            names = ", ".join("--" + n for n in given)
+            raise CliError(f"{names} cannot be given with --resume: the run directory's own "
+                           f"preset.toml fixes the pipeline")
+        preset_path = Path(resume) / "preset.toml"
+        if not preset_path.is_file():
+            raise CliError(f"{resume} is not a `qd run` directory (no preset.toml)")
+    else:
+        preset_path = resolve_preset(preset)
     data = load_preset(preset_path)
-    out = Path(out) if out is not None else Path("runs") / preset_path.stem
+    if resume is not None:
+        out = Path(resume)
+    else:
+        out = Path(out) if out is not None else Path("runs") / preset_path.stem
     text = preset_path.read_text()
     plan: list[tuple[str, list[str]]] = []
     pretrain_dir, evolve_dir = out / "pretrain", out / "evolve"
@@ -146,10 +195,11 @@ def run(
             raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
     if data.get("tags"):
         _check_tags(data["tags"], preset_path)
-    out = prepare_out_dir(out, overwrite)
     from qmix_rl.checkpoint import atomic_write_text
 
-    atomic_write_text(out / "preset.toml", text)
+    if resume is None:
+        out = prepare_out_dir(out, overwrite)
+        atomic_write_text(out / "preset.toml", text)
     if data.get("tags"):
         atomic_write_text(out / "tags.toml", "[tags]\n" + "".join(
             f"{k} = {v!r}\n" for k, v in data["tags"].items()))
@@ -157,6 +207,12 @@ def run(
     started = time.perf_counter()
     for i, (stage, args) in enumerate(plan, 1):
         console.rule(f"[bold]stage {i}/{len(plan)}: qd {stage}")
+        if resume is not None:
+            resumed_args, what = _resumed(stage, args, out)
+            console.print(f"resuming the pipeline: this stage {what}")
+            if resumed_args is None:
+                continue
+            args = resumed_args
         console.print("qd " + " ".join([stage, *args]), style="dim")
         t0 = time.perf_counter()
         try:
@@ -164,6 +220,10 @@ def run(
         except ClickException as e:
             console.print(f"[bold red]error:[/] {e.format_message()}")
             code = 2
+        if code == 130:  # Ctrl-C: the stage kept its last checkpoint
+            console.print(f"[yellow]interrupted[/] in stage {stage}; continue the pipeline with "
+                          f"`qd run --resume {out}`")
+            raise typer.Exit(code=code)
         if code not in (None, 0):
             console.print(f"[bold red]stage {stage} failed[/] (exit code {code}); the files of the "
                           f"earlier stages are in {out}")

@@ -121,9 +121,11 @@ class QmixPGEmitter(Emitter):
         k_select, k_train = jax.random.split(key)
         parents = repertoire.select(k_select, self._cfg.pg_offspring).genotypes
         keys = jax.random.split(k_train, self._cfg.pg_offspring)
-        # One offspring after another (lax.map), not vmap: vmap turns every matmul of the
-        # GRU backward pass into a batched one, which XLA's CPU backend runs ~25 % slower
-        # (bench: 24.6 s vs 18.9 s for 3 offspring x 10 steps at hidden 256).
+        # One offspring after another (lax.map), not vmap. Under vmap the packing's
+        # lax.switch becomes a select that runs every level's branch, and every matmul of
+        # the GRU backward pass becomes a batched one, which XLA's CPU backend runs ~25 %
+        # slower (measured before packing: 24.6 s vs 18.9 s for 3 offspring x 10 steps at
+        # hidden 256).
         offspring = jax.lax.map(
             lambda pk: self.improve(pk[0], emitter_state.buffer, pk[1]), (parents, keys)
         )

@@ -27,8 +27,8 @@ from safetensors.numpy import save as st_save
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_bytes, load_state, params_to_tensors, save_policy,
-    save_state, tensors_to_params,
+    CheckpointError, atomic_write_bytes, load_state, params_to_tensors, read_state_info,
+    save_policy, save_state, tensors_to_params,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
@@ -161,6 +161,14 @@ def export_elite(repertoire: Repertoire, cell: int, out: Path) -> Path:
 def save_run_state(path: Path, state: Any, info: dict) -> None:
     """Write atomically, streamed (see qmix_rl.checkpoint.save_state)."""
     save_state(Path(path), state, RUN_STATE_FORMAT, FORMAT_VERSION, info)
+
+
+def read_run_state_info(path: Path) -> dict:
+    """The iteration, metrics and seeds of a run state, without reading its arrays."""
+    try:
+        return read_state_info(Path(path), RUN_STATE_FORMAT, FORMAT_VERSION)
+    except CheckpointError as e:
+        raise RepertoireError(str(e)) from None
 
 
 def load_run_state(path: Path, template: Any) -> tuple[Any, dict]:

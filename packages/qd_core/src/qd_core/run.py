@@ -28,8 +28,8 @@ from qd_core.evolve import (
 )
 from qd_core.plots import plot_curves, plot_heatmap
 from qd_core.repertoire import (
-    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, save_repertoire,
-    save_run_state,
+    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, read_run_state_info,
+    save_repertoire, save_run_state,
 )
 from qmix_rl.checkpoint import (
     CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint,
@@ -107,7 +107,10 @@ def run_evolution(
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape), x.dtype),
                            jax.eval_shape(ev.nets.init, key_shape))
         repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, one, key_shape)
-        run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
+        # Compiled before the state is loaded (see compile_chunks), and only if a chunk is
+        # left to run: resuming a complete run (as `qd run --resume` does) costs no compile.
+        if read_run_state_info(out / RUN_STATE_FILE)["iteration"] < total:
+            run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
         template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
         state, info = load_run_state(out / RUN_STATE_FILE, template)
         repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 from safetensors import SafetensorError, safe_open
@@ -273,19 +274,7 @@ def save_state(path: Path, state: Any, fmt: str, version: int, info: dict) -> No
     atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
 
 
-def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, dict]:
-    """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from a `save_state` file;
-    returns (state, info). Raises CheckpointError naming what does not fit."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"run state file {str(path)!r} does not exist")
-    try:
-        # Tensor by tensor from the mapped file, not via one bytes copy of the whole file.
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-            tensors = {name: f.get_tensor(name) for name in f.keys()}
-    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{str(path)!r} is not a readable run state (damaged?): {e}") from None
+def _state_info(path: Path, meta: dict, fmt: str, version: int) -> dict:
     if meta.get("format") != fmt:
         raise CheckpointError(f"{str(path)!r} is not a {fmt} file (format {meta.get('format')!r})")
     if meta.get("format_version") != str(version):
@@ -293,22 +282,57 @@ def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, 
             f"{str(path)!r} has format version {meta.get('format_version')}; this version "
             f"reads {version}"
         )
-    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    leaves = []
-    for p, want in paths:
-        name = jax.tree_util.keystr(p)
-        got = tensors.get(name)
-        if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
-            raise CheckpointError(
-                f"{str(path)!r} does not match this run's config at {name} (expected "
-                f"{tuple(want.shape)} {want.dtype}, found "
-                f"{None if got is None else (got.shape, got.dtype)})"
-            )
-        leaves.append(got)
-    if len(tensors) != len(leaves):
-        raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")
     try:
-        info = json.loads(meta["info"])
+        return json.loads(meta["info"])
     except (KeyError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{str(path)!r} has damaged metadata: {e}") from None
+
+
+def _unreadable(path: Path, e: Exception) -> CheckpointError:
+    return CheckpointError(f"{str(path)!r} is not a readable run state (damaged?): {e}")
+
+
+def read_state_info(path: Path, fmt: str, version: int) -> dict:
+    """The `info` of a `save_state` file, without reading its arrays."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"run state file {str(path)!r} does not exist")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        raise _unreadable(path, e) from None
+    return _state_info(path, meta, fmt, version)
+
+
+def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, dict]:
+    """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from a `save_state` file;
+    returns (state as device arrays, info). Raises CheckpointError naming what does not fit.
+
+    Leaf by leaf from the mapped file, each copied into a device array that the caller can
+    donate, so a gigabyte buffer is in memory once, not as a numpy copy plus a device one."""
+    info = read_state_info(path, fmt, version)
+    path = Path(path)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            names = set(f.keys())
+            for p, want in paths:
+                name = jax.tree_util.keystr(p)
+                got = f.get_tensor(name) if name in names else None
+                if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
+                    raise CheckpointError(
+                        f"{str(path)!r} does not match this run's config at {name} (expected "
+                        f"{tuple(want.shape)} {want.dtype}, found "
+                        f"{None if got is None else (got.shape, got.dtype)})"
+                    )
+                leaves.append(jnp.array(got, copy=True))
+                del got
+    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        if isinstance(e, CheckpointError):
+            raise
+        raise _unreadable(path, e) from None
+    if len(names) != len(leaves):
+        raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")
     return jax.tree_util.tree_unflatten(treedef, leaves), info

@@ -28,12 +28,13 @@ import numpy as np
 
 from qmix_rl.checkpoint import (
     CheckpointError, atomic_write_bytes, atomic_write_csv, atomic_write_text, load_state,
-    save_policy, save_state,
+    read_state_info, save_policy, save_state,
 )
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.train import make_pretrainer
+from qmix_rl.memory import release_free_memory
+from qmix_rl.train import compile_updates, make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
 CONFIG_FILE = "config.json"
@@ -120,23 +121,26 @@ def run_pretraining(
     total_updates = cfg.num_updates
     per_test = cfg.updates_per_test
     per_chunk = max(1, per_test // max(1, progress_chunks_per_test))
+    template = jax.eval_shape(trainer.init, k_init)
     if resume:
         state_path = out / TRAIN_STATE_FILE
         if not state_path.is_file():
             raise CheckpointError(
                 f"{str(out)!r} has no {TRAIN_STATE_FILE} to resume from: the run finished "
                 f"(its policy is {out / POLICY_FILE}) or never reached its first test")
-        state, info = load_state(state_path, jax.eval_shape(trainer.init, k_init),
-                                 TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
+        info = read_state_info(state_path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
         if info.get("config") != cfg.to_dict():
             raise CheckpointError(
                 f"{str(state_path)!r} was written by another config than {out / CONFIG_FILE} "
                 f"holds; was config.json edited? Start a new run instead")
-        state = jax.device_put(state)  # device arrays, so that run_updates can donate them
+    run_updates = compile_updates(trainer, template)  # before the replay buffer exists
+    if resume:
+        state, info = load_state(state_path, template, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
         rows, done_updates, wall_offset = info["rows"], info["done_updates"], info["wall_time"]
     else:
         atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
         state = trainer.init(k_init)
+        release_free_memory()  # what compiling `init` freed
         rows, done_updates, wall_offset = [], 0, 0.0
 
     def wall() -> float:
@@ -184,7 +188,7 @@ def run_pretraining(
     while done_updates < total_updates:
         next_test = min(total_updates, (done_updates // per_test + 1) * per_test)
         n = min(per_chunk, next_test - done_updates)
-        new_state, metrics = trainer.run_updates(state, n)
+        new_state, metrics = run_updates(state, n)
         trained = int(metrics.trained_updates)
         chunk_loss = float(metrics.loss_sum) / trained if trained else 0.0
         if not math.isfinite(chunk_loss):

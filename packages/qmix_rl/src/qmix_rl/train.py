@@ -19,6 +19,7 @@ import optax
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
 from qmix_rl.loss import agent_q_values, qmix_loss, target_agent_q_values
+from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import PackLevel, fits, pack_episodes
 from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
@@ -246,3 +247,13 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
     return Pretrainer(
         init=jax.jit(init), collect=jax.jit(collect), run_updates=run_updates, test=test
     )
+
+
+def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
+    """`trainer.run_updates` compiled ahead of time for states shaped like `template` (arrays
+    or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
+    exists: the compiler's transient heap is then handed back to the OS before the replay
+    buffer is allocated, instead of staying resident on top of it."""
+    compiled = trainer.run_updates.lower(template, 1).compile()
+    release_free_memory()
+    return compiled
