@@ -67,6 +67,8 @@ def main() -> None:
     state, _ = run_updates(state, a.updates)
     jax.block_until_ready(state)
     per_update = (time.perf_counter() - start) / a.updates
+    # The loop's own peak, before the separately compiled timing functions below add theirs.
+    loop_peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
     collect_s = timed(trainer.collect, state.params, state.envs, jax.random.PRNGKey(1), 0.1)
     tx = make_optimizer(cfg)
@@ -87,7 +89,8 @@ def main() -> None:
     print(f"seconds per update: {per_update:.3f} (collect {collect_s:.3f}, "
           f"gradient steps {grad_s:.3f}, rest {per_update - collect_s - grad_s:.3f})")
     print(f"gradient-step agent-net GFLOP/s: {gflops:.1f}")
-    print(f"peak resident memory: {peak_gib:.2f} GiB")
+    print(f"peak resident memory: {loop_peak_gib:.2f} GiB for the training loop as `qd "
+          f"pretrain` runs it, {peak_gib:.2f} GiB with this script's timing functions")
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / TRAIN_STATE_FILE

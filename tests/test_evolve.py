@@ -21,7 +21,7 @@ from qd_core.evolve import EvolveConfig, initial_population, make_evolution
 from qd_core.grid import cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
-from qmix_rl.loss import qmix_loss, target_agent_q_values
+from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
 
 CFG = EvolveConfig(
@@ -89,7 +89,7 @@ def test_pg_emitter_lowers_the_qmix_loss_against_its_parent(started, tiny_nets, 
     # The first of the minibatches the emitter drew with this key.
     batch = jax.tree.map(lambda x: x[0], sample(buffer, key, (cfg.gradient_steps,
                                                                  cfg.minibatch_episodes)))
-    tq = target_agent_q_values(tiny_nets, seed.agent, jax.tree.map(lambda x: x[None], batch))[0]
+    tq = agent_q_values(tiny_nets, seed.agent, batch)
     before = qmix_loss(seed, seed.mixer, tq, batch, tiny_nets, CFG.loss)
     after = qmix_loss(child, seed.mixer, tq, batch, tiny_nets, CFG.loss)
     assert float(after) < float(before)

@@ -36,7 +36,7 @@ def pretrain(
     out: Path = typer.Option(Path("runs/pretrain"), help="Run directory to write."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
     resume: Optional[Path] = typer.Option(
-        None, help="Continue the unfinished run in this directory from its last test, with "
+        None, help="Continue the unfinished run in this directory from its last saved test, with "
                    "the run's own config (no other option may be given)."),
 ) -> None:
     """Train a QMIX team and write policy.safetensors, config.json, learning_curve.csv/.png.
@@ -119,7 +119,7 @@ def pretrain(
         except KeyboardInterrupt:
             bar.stop()
             console.print(f"[yellow]interrupted[/]: the last good policy is {out / POLICY_FILE}; "
-                          f"continue from the last test with `qd pretrain --resume {out}`")
+                          f"continue from the last saved test with `qd pretrain --resume {out}`")
             raise typer.Exit(code=130) from None
     final = summary["final"]
     console.print(

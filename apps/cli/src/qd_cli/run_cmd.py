@@ -105,7 +105,7 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
     if stage == "pretrain":
         d = out / "pretrain"
         if (d / TRAIN_STATE_FILE).is_file():
-            return ["--resume", str(d)], "resumes from its last test"
+            return ["--resume", str(d)], "resumes from its last saved test"
         # learning_curve.png is drawn once, when the run completes.
         if (d / POLICY_FILE).is_file() and (d / "learning_curve.png").is_file():
             return None, "complete, kept"

@@ -21,19 +21,6 @@ def agent_q_values(nets: TeamNetworks, agent_params, batch: Segment) -> jax.Arra
     return q
 
 
-def target_agent_q_values(nets: TeamNetworks, target_agent_params, batches: Segment) -> jax.Array:
-    """Target Q-values for several minibatches (G, B, ...) in one pass.
-
-    The target network is fixed across the gradient steps of one update (and of one emitter
-    call in QD), so all its forward passes fold into one large batch: same FLOPs, far
-    better matmul efficiency than G small passes.
-    """
-    g, b = batches.reward.shape[:2]
-    flat = jax.tree.map(lambda x: x.reshape(g * b, *x.shape[2:]), batches)
-    q = agent_q_values(nets, target_agent_params, flat)  # (T, G*B, N, A)
-    return jnp.moveaxis(q.reshape(q.shape[0], g, b, *q.shape[2:]), 1, 0)  # (G, T, B, N, A)
-
-
 def qmix_loss(
     params: TeamParams,
     target_mixer_params,

@@ -5,7 +5,7 @@ Files in the run directory (all written atomically):
   config.json              the resolved PretrainConfig
   learning_curve.csv       env_steps, test_return, test_win_rate, loss, wall_time
   learning_curve.png       test return and win rate against env steps
-  train_state.safetensors  while the run is unfinished: the whole training state at the last
+  train_state.safetensors  while the run is unfinished: the whole training state at a recent
                            test (params, target, optimiser, replay buffer, envs, PRNG key),
                            to resume from; removed when the run completes
 
@@ -41,6 +41,7 @@ CONFIG_FILE = "config.json"
 TRAIN_STATE_FILE = "train_state.safetensors"
 TRAIN_STATE_FORMAT = "qmix_rl.train_state"
 TRAIN_STATE_VERSION = 1
+STATE_SAVE_GAP = 19.0  # see save_train_state
 CURVE_COLUMNS = ("env_steps", "test_return", "test_win_rate", "loss", "wall_time")
 
 
@@ -167,17 +168,26 @@ def run_pretraining(
             extra={"env_steps": int(state.env_steps), "learning_curve": rows[-1:]},
         )
 
+    last_save = {"at": None, "took": 0.0}
+
     def save_train_state() -> None:
-        # Only at tests: there the loss average restarts, so the state is all there is.
-        # (A few seconds for the thesis' 2 GB replay buffer, 21 times per run.)
+        # Only at tests: there the loss average restarts, so the state is all there is. The
+        # 2 GB replay buffer of the default size takes ~7 s to write and sync here, which
+        # would be 6 % of a CPU-sized run testing every 2 minutes: after the first save of
+        # this process, save only once the training since the last one is STATE_SAVE_GAP
+        # times what that save took (at most ~5 % of the time goes to saving).
+        now = time.perf_counter()
+        if last_save["at"] is not None and now - last_save["at"] < STATE_SAVE_GAP * last_save["took"]:
+            return
         save_state(out / TRAIN_STATE_FILE, state, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION,
                    {"config": cfg.to_dict(), "rows": rows, "done_updates": done_updates,
                     "wall_time": wall()})
+        last_save["at"] = time.perf_counter()
+        last_save["took"] = last_save["at"] - now
 
-    if not resume:
+    if not resume:  # (no train state yet: resuming from step 0 would be starting over)
         test(0, float("nan"))
         checkpoint()
-        save_train_state()
     last_test = rows[-1]
     total_steps = total_updates * cfg.steps_per_update
     if resume:
