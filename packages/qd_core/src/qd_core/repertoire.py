@@ -27,8 +27,8 @@ from safetensors.numpy import save as st_save
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_bytes, load_state, params_to_tensors, read_state_info,
-    save_policy, save_state, tensors_to_params,
+    CheckpointError, atomic_write_bytes, check_format, load_state, params_to_tensors,
+    read_state_info, save_policy, save_state, tensors_to_params,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
@@ -59,13 +59,10 @@ def _read(path: Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]
 
 
 def _check_format(path: Path, meta: dict, fmt: str) -> None:
-    if meta.get("format") != fmt:
-        raise RepertoireError(f"{str(path)!r} is not a {fmt} file (format {meta.get('format')!r})")
-    if meta.get("format_version") != str(FORMAT_VERSION):
-        raise RepertoireError(
-            f"{str(path)!r} has format version {meta.get('format_version')}; this qd_core "
-            f"reads version {FORMAT_VERSION}"
-        )
+    try:
+        check_format(path, meta, fmt, FORMAT_VERSION)
+    except CheckpointError as e:
+        raise RepertoireError(str(e)) from None
 
 
 @dataclass

@@ -274,14 +274,19 @@ def save_state(path: Path, state: Any, fmt: str, version: int, info: dict) -> No
     atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
 
 
-def _state_info(path: Path, meta: dict, fmt: str, version: int) -> dict:
+def check_format(path: Path, meta: dict, fmt: str, version: int) -> None:
+    """Raise CheckpointError unless a file's metadata names format `fmt`, version `version`."""
     if meta.get("format") != fmt:
         raise CheckpointError(f"{str(path)!r} is not a {fmt} file (format {meta.get('format')!r})")
     if meta.get("format_version") != str(version):
         raise CheckpointError(
             f"{str(path)!r} has format version {meta.get('format_version')}; this version "
-            f"reads {version}"
+            f"reads version {version}"
         )
+
+
+def _state_info(path: Path, meta: dict, fmt: str, version: int) -> dict:
+    check_format(path, meta, fmt, version)
     try:
         return json.loads(meta["info"])
     except (KeyError, json.JSONDecodeError) as e:
