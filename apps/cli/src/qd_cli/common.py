@@ -25,6 +25,18 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(code=2)
 
 
+def on_command_line(ctx: typer.Context, name: str) -> bool:
+    """Whether option `name` was given on the command line (not defaulted)."""
+    # By name: Typer ships its own copy of click, whose ParameterSource is another enum.
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
+
+
+def flags_given(ctx: typer.Context, names) -> str:
+    """The options of `names` given on the command line, as "--a, --b" ("" for none)."""
+    return ", ".join("--" + n.replace("_", "-") for n in names if on_command_line(ctx, n))
+
+
 def parse_count(value: str, name: str, minimum: int = 1) -> int:
     """Accept '2e6', '2000000' or '2_000_000' for integer counts."""
     try:

@@ -10,7 +10,9 @@ from typing import List, Optional
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from qd_cli.common import CliError, console, parse_count, prepare_out_dir
+from qd_cli.common import (
+    CliError, console, flags_given, on_command_line, parse_count, prepare_out_dir,
+)
 
 # Options that define the search; on --resume they come from the run directory.
 _FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_sigma",
@@ -19,12 +21,6 @@ _FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_s
                     "gradient_steps", "minibatch_episodes", "buffer_episodes", "learning_rate",
                     "checkpoint_every", "chunk_iterations", "packing", "matmul_dtype", "out",
                     "overwrite")
-
-
-def _on_command_line(ctx: typer.Context, name: str) -> bool:
-    # By name: Typer ships its own copy of click, whose ParameterSource is another enum.
-    source = ctx.get_parameter_source(name)
-    return source is not None and source.name == "COMMANDLINE"
 
 
 def evolve(
@@ -83,17 +79,14 @@ def evolve(
     try:
         steps = parse_count(total_steps, "--total-steps")
         if resume is not None:
-            given = [n for n in _FIXED_ON_RESUME
-                     if _on_command_line(ctx, n)]
-            if given:
-                names = ", ".join("--" + n.replace("_", "-") for n in given)
-                raise CliError(f"{names} cannot be changed on --resume: the run's own "
+            if given := flags_given(ctx, _FIXED_ON_RESUME):
+                raise CliError(f"{given} cannot be changed on --resume: the run's own "
                                f"config.json fixes them (only --total-steps may extend it)")
             out = Path(resume)
             cfg, run_config = read_run_config(out)
             if not (out / RUN_STATE_FILE).is_file():
                 raise CliError(f"{out} has no {RUN_STATE_FILE} to resume from")
-            if _on_command_line(ctx, "total_steps"):
+            if on_command_line(ctx, "total_steps"):
                 cfg = replace(cfg, total_steps=steps)
             seed_refs = run_config.get("seed_policies", [])
         else:

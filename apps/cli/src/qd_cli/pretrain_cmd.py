@@ -8,13 +8,7 @@ from typing import Optional
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from qd_cli.common import CliError, console, parse_count, prepare_out_dir
-
-
-def _given_on_command_line(ctx: typer.Context, names) -> list[str]:
-    # By name: Typer ships its own copy of click, whose ParameterSource is another enum.
-    sources = ((n, ctx.get_parameter_source(n)) for n in names)
-    return [n for n, s in sources if s is not None and s.name == "COMMANDLINE"]
+from qd_cli.common import CliError, console, flags_given, parse_count, prepare_out_dir
 
 
 def pretrain(
@@ -49,23 +43,17 @@ def pretrain(
     from qmix_rl.config import NetworkConfig, PretrainConfig
     from qmix_rl.env import UnknownScenarioError
     from qmix_rl.pretrain import (
-        POLICY_FILE, TRAIN_STATE_FILE, TrainingDiverged, read_run_config, run_pretraining,
+        POLICY_FILE, TrainingDiverged, check_resumable, read_run_config, run_pretraining,
     )
 
     try:
         if resume is not None:
-            given = _given_on_command_line(
-                ctx, [n for n in ctx.params if n != "resume"])
-            if given:
-                names = ", ".join("--" + n.replace("_", "-") for n in given)
-                raise CliError(f"{names} cannot be given with --resume: the run's own "
+            if given := flags_given(ctx, [n for n in ctx.params if n != "resume"]):
+                raise CliError(f"{given} cannot be given with --resume: the run's own "
                                f"config.json fixes every setting")
             out = Path(resume)
             cfg = read_run_config(out)
-            if not (out / TRAIN_STATE_FILE).is_file():
-                raise CliError(
-                    f"{out} has no {TRAIN_STATE_FILE} to resume from: the run finished (its "
-                    f"policy is {out / POLICY_FILE}) or never reached its first test")
+            check_resumable(out)
         else:
             steps = parse_count(total_steps, "--total-steps")
             cfg = PretrainConfig(

@@ -25,7 +25,7 @@ from typing import Any, Optional
 
 import typer
 
-from qd_cli.common import CliError, console, prepare_out_dir
+from qd_cli.common import CliError, console, flags_given, prepare_out_dir
 
 PRESET_DIR = Path(__file__).parent / "presets"
 STAGES = ("pretrain", "evolve", "reevaluate", "render")
@@ -144,12 +144,8 @@ def run(
 
     group = typer.main.get_command(app)
     if resume is not None:
-        given = [n for n in ("preset", "out", "overwrite")
-                 if (src := ctx.get_parameter_source(n)) is not None
-                 and src.name == "COMMANDLINE"]
-        if given:
-            names = ", ".join("--" + n for n in given)
-            raise CliError(f"{names} cannot be given with --resume: the run directory's own "
+        if given := flags_given(ctx, ("preset", "out", "overwrite")):
+            raise CliError(f"{given} cannot be given with --resume: the run directory's own "
                            f"preset.toml fixes the pipeline")
         preset_path = Path(resume) / "preset.toml"
         if not preset_path.is_file():

@@ -334,9 +334,9 @@ def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, 
                     )
                 leaves.append(jnp.array(got, copy=True))
                 del got
+    except CheckpointError:
+        raise
     except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
-        if isinstance(e, CheckpointError):
-            raise
         raise _unreadable(path, e) from None
     if len(names) != len(leaves):
         raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")

@@ -98,6 +98,16 @@ def read_run_config(out: Path) -> PretrainConfig:
         raise CheckpointError(f"{str(path)!r} is damaged: {e}") from None
 
 
+def check_resumable(out: Path) -> Path:
+    """The train state of the run in `out`, or CheckpointError saying why there is none."""
+    path = Path(out) / TRAIN_STATE_FILE
+    if not path.is_file():
+        raise CheckpointError(
+            f"{str(out)!r} has no {TRAIN_STATE_FILE} to resume from: the run finished (its "
+            f"policy is {Path(out) / POLICY_FILE}) or never reached its first test")
+    return path
+
+
 def run_pretraining(
     cfg: PretrainConfig,
     out: Path,
@@ -124,11 +134,7 @@ def run_pretraining(
     per_chunk = max(1, per_test // max(1, progress_chunks_per_test))
     template = jax.eval_shape(trainer.init, k_init)
     if resume:
-        state_path = out / TRAIN_STATE_FILE
-        if not state_path.is_file():
-            raise CheckpointError(
-                f"{str(out)!r} has no {TRAIN_STATE_FILE} to resume from: the run finished "
-                f"(its policy is {out / POLICY_FILE}) or never reached its first test")
+        state_path = check_resumable(out)
         info = read_state_info(state_path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
         if info.get("config") != cfg.to_dict():
             raise CheckpointError(
