@@ -58,3 +58,56 @@ def test_bfloat16_training_matmuls_approximate_float32_and_leave_acting_alone(te
         assert a.dtype == jnp.float32
         rel = float(jnp.linalg.norm(a - c) / (jnp.linalg.norm(c) + 1e-12))
         assert rel < 0.05
+
+
+def test_agent_network_matches_flax_gru_cell_and_its_autodiff_gradients():
+    """The hand-written GRU (per-gate loops, custom backward pass) against flax's GRUCell
+    scanned step by step and differentiated by JAX, on the same params and resets."""
+    import flax.linen as nn
+
+    h, t, b, d, a = 8, 6, 3, 5, 4
+    net = AgentQNetwork(hidden_size=h, num_actions=a)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    obs = jax.random.normal(keys[0], (t, b, d))
+    resets = jax.random.uniform(keys[1], (t, b)) < 0.3
+    hidden0 = jax.random.normal(keys[2], (b, h))
+    params = net.init(keys[3], hidden0, obs, resets)
+    # Non-zero biases, so that a bias in the wrong gate would show.
+    params = jax.tree.map(lambda x: x + 0.1 * jnp.cos(jnp.arange(x.size).reshape(x.shape)),
+                          params)
+
+    def reference(p, hidden):
+        p = p["params"]
+        k_in, b_in = p["gru_input"]["kernel"], p["gru_input"]["bias"]
+        k_h = p["gru_hidden_kernel"]
+        cols = {g: slice(i * h, (i + 1) * h) for i, g in enumerate("rzn")}
+        cell_params = {"params": {
+            **{f"i{g}": {"kernel": k_in[:, c], "bias": b_in[c]} for g, c in cols.items()},
+            "hr": {"kernel": k_h[:, cols["r"]]}, "hz": {"kernel": k_h[:, cols["z"]]},
+            "hn": {"kernel": k_h[:, cols["n"]], "bias": p["gru_hidden_bias_n"]},
+        }}
+        cell = nn.GRUCell(features=h)
+
+        def step(carry, inputs):
+            x, reset = inputs
+            carry = jnp.where(reset[:, None], 0.0, carry)
+            x = nn.relu(x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
+            carry, out = cell.apply(cell_params, carry, x)
+            return carry, out
+
+        last, hs = jax.lax.scan(step, hidden, (obs, resets))
+        return last, hs @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"]
+
+    ours_last, ours_q = net.apply(params, hidden0, obs, resets)
+    ref_last, ref_q = reference(params, hidden0)
+    np.testing.assert_allclose(ours_q, ref_q, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ours_last, ref_last, rtol=1e-5, atol=1e-6)
+
+    def objective(fn):
+        return lambda p, hid: jnp.sum(jnp.sin(fn(p, hid)[1])) + jnp.sum(fn(p, hid)[0] ** 2)
+
+    ours = jax.grad(objective(lambda p, hid: net.apply(p, hid, obs, resets)), (0, 1))(
+        params, hidden0)
+    ref = jax.grad(objective(reference), (0, 1))(params, hidden0)
+    for got, want in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)

@@ -13,14 +13,31 @@ import numpy as np
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
 from qmix_rl.gru import gru_sequence
-from qmix_rl.precision import dense_dot_general
+from qmix_rl.precision import dense_dot_general, matmul
+
+
+class GateInputs(nn.Module):
+    """The GRU's input-side projection: a Dense layer to 3H features (r, z, n parts, with
+    biases), returned as three (..., H) arrays so that the time loop reads each gate
+    contiguously (see gru.py). Params are a Dense layer's: kernel (in, 3H), bias (3H,)."""
+
+    hidden_size: int
+    matmul_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        h = self.hidden_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], 3 * h))
+        bias = self.param("bias", nn.initializers.zeros_init(), (3 * h,))
+        return tuple(matmul(x, kernel[:, i * h:(i + 1) * h], self.matmul_dtype)
+                     + bias[i * h:(i + 1) * h] for i in range(3))
 
 
 class AgentQNetwork(nn.Module):
     """Recurrent per-agent Q-network over a whole sequence.
 
-    The GRU follows flax's GRUCell equations, but its input-side gate projections are one
-    large matmul over all time steps outside the time loop; only the hidden-side matmul is
+    The GRU follows flax's GRUCell equations, but its input-side gate projections are large
+    matmuls over all time steps outside the time loop; only the hidden-side matmul is
     sequential, and its backward pass is hand-written (see gru.py). On a CPU this loop is
     where most of the training time goes.
     """
@@ -39,11 +56,11 @@ class AgentQNetwork(nn.Module):
         dense = nn.Dense if dtype == jnp.float32 else partial(
             nn.Dense, dot_general=dense_dot_general(dtype))
         x = nn.relu(dense(h_size, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(obs))
-        gates_x = dense(3 * h_size, name="gru_input")(x)  # r, z, n input parts + biases
+        gates_x = GateInputs(h_size, dtype, name="gru_input")(x)
         w_h = self.param("gru_hidden_kernel", nn.initializers.orthogonal(), (h_size, 3 * h_size))
         b_hn = self.param("gru_hidden_bias_n", nn.initializers.zeros_init(), (h_size,))
 
-        keep = 1.0 - resets.astype(gates_x.dtype)
+        keep = 1.0 - resets.astype(x.dtype)
         hs = gru_sequence(gates_x, hidden, w_h, b_hn, keep, dtype)
         hidden = hs[-1]
         q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0))(hs)
