@@ -3,12 +3,13 @@
 Training time on a CPU is the GRU's time loop, and two things make a loop step slow there:
 the small matmuls, and element-wise work that XLA cannot vectorise well inside a loop.
 - Autodiff of a scanned GRU does two matmuls per step on the way back (input gradient and
-  weight gradient) plus the transcendental functions; here the backward loop does one small
-  matmul per step and the recurrent weight gradient is a few large matmuls after the loop,
-  which run at close to the CPU's peak.
+  weight gradient) plus the transcendental functions; here the backward loop does only the
+  input-gradient matmuls (one small one per gate) and the recurrent weight gradient is three
+  large matmuls after the loop, which run at close to the CPU's peak.
 - Every per-step input and output is its own contiguous (T, B, H) array, one per gate. Slicing
   the gates out of one (T, B, 3H) array inside the loop made XLA's fused element-wise code
-  index element by element: the forward loop ran 1.5x slower for the same arithmetic.
+  index element by element: the forward loop ran 1.5-1.7x slower for the same arithmetic
+  (`bench/gru_loop.py`).
 
 The equations are flax's GRUCell's (reset gate applied to the hidden-side candidate, bias on
 that part only); gates are ordered r, z, n in the (H, 3H) recurrent kernel.
