@@ -48,7 +48,7 @@ class EvolveProgress:
     total_iterations: int
     env_steps: int
     total_steps: int
-    steps_per_second: float
+    steps_per_second: float  # averaged since this call started evolving, checkpoints included
     coverage: float
     max_fitness: float
     qd_score: float
@@ -170,7 +170,6 @@ def run_evolution(
             write_metrics(out, rows)
         t = time.perf_counter()
         rate = (iteration - rate_it) * per_iteration / max(t - rate_t, 1e-9)
-        rate_t, rate_it = t, iteration
         last = rows[-1]
         on_progress(EvolveProgress(iteration, total, iteration * per_iteration,
                                    total * per_iteration, rate, last["coverage"],

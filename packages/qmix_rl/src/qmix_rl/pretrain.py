@@ -53,6 +53,8 @@ class TrainingDiverged(RuntimeError):
 class Progress:
     env_steps: int
     total_steps: int
+    # Averaged since this call started training, tests and checkpoints included: a chunk's
+    # own rate swings with the test and the saves that end it (to a quarter of the others).
     steps_per_second: float
     last_win_rate: Optional[float]
     last_return: Optional[float]
@@ -227,7 +229,6 @@ def run_pretraining(
                 save_train_state()
         now = time.perf_counter()
         rate = (env_steps - rate_steps) / max(now - rate_t, 1e-9)
-        rate_t, rate_steps = now, env_steps
         on_progress(Progress(env_steps, total_steps, rate, last_test["test_win_rate"],
                              last_test["test_return"], chunk_loss))
     plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
