@@ -4,7 +4,8 @@ Issue 2's speed targets are relative to JaxMARL's `baselines/QLearning/qmix_rnn.
 2-core machine's speed drifts by up to 25 % within an hour, so figures from separate runs
 (or from another day) cannot settle a 1.3x question: here the two loops alternate, round by
 round, in the same process and on the same jax. The script is not in the jaxmarl wheel; pass
-a checkout's copy. It is imported, not copied, and run with its own `make_train`:
+a checkout's copy (this script was written against its version at commit 014b4f0). It is
+imported, not copied, and run with its own `make_train`:
 
     git clone https://github.com/FLAIROx/JaxMARL /tmp/JaxMARL
     uv run --group jaxmarl-reference python bench/jaxmarl_reference.py \\
@@ -53,11 +54,15 @@ def load_reference(path: Path):
             sys.modules[name] = stub
     spec = importlib.util.spec_from_file_location("jaxmarl_qmix_rnn", path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except ModuleNotFoundError as err:
+        sys.exit(f"{path} needs {err.name!r}: run this script with "
+                 "`uv run --group jaxmarl-reference python bench/jaxmarl_reference.py ...`")
     for attr in ("make_train", "env_from_config"):
         if not hasattr(module, attr):
             sys.exit(f"{path} has no `{attr}`: this script expects JaxMARL's "
-                     "baselines/QLearning/qmix_rnn.py (2024-2025 versions)")
+                     "baselines/QLearning/qmix_rnn.py (written against its version at commit 014b4f0)")
     return module
 
 
