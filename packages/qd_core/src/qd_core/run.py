@@ -150,7 +150,7 @@ def run_evolution(
     if not resume:
         checkpoint()
     write_metrics(out, rows)
-    rate_t, rate_it = time.perf_counter(), iteration
+    started_at, start_iteration = time.perf_counter(), iteration
     while iteration < total:
         next_checkpoint = (iteration // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         n = min(cfg.chunk_iterations, next_checkpoint - iteration, total - iteration)
@@ -169,7 +169,7 @@ def run_evolution(
         else:
             write_metrics(out, rows)
         t = time.perf_counter()
-        rate = (iteration - rate_it) * per_iteration / max(t - rate_t, 1e-9)
+        rate = (iteration - start_iteration) * per_iteration / max(t - started_at, 1e-9)
         last = rows[-1]
         on_progress(EvolveProgress(iteration, total, iteration * per_iteration,
                                    total * per_iteration, rate, last["coverage"],

@@ -202,7 +202,7 @@ def run_pretraining(
         on_progress(Progress(int(state.env_steps), total_steps, 0.0, last_test["test_win_rate"],
                              last_test["test_return"], None, resumed=True))
     loss_sum, loss_n = 0.0, 0
-    rate_t, rate_steps = time.perf_counter(), int(state.env_steps)
+    started_at, start_steps = time.perf_counter(), int(state.env_steps)
     while done_updates < total_updates:
         next_test = min(total_updates, (done_updates // per_test + 1) * per_test)
         n = min(per_chunk, next_test - done_updates)
@@ -228,7 +228,7 @@ def run_pretraining(
             if done_updates < total_updates:
                 save_train_state()
         now = time.perf_counter()
-        rate = (env_steps - rate_steps) / max(now - rate_t, 1e-9)
+        rate = (env_steps - start_steps) / max(now - started_at, 1e-9)
         on_progress(Progress(env_steps, total_steps, rate, last_test["test_win_rate"],
                              last_test["test_return"], chunk_loss))
     plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
