@@ -61,18 +61,21 @@ def load_reference(path: Path):
                  "`uv run --group jaxmarl-reference python bench/jaxmarl_reference.py ...`")
     for attr in ("make_train", "env_from_config"):
         if not hasattr(module, attr):
-            sys.exit(f"{path} has no `{attr}`: this script expects JaxMARL's "
-                     "baselines/QLearning/qmix_rnn.py (written against its version at commit 014b4f0)")
+            sys.exit(f"{path} has no `{attr}`: this script expects JaxMARL's baselines/"
+                     "QLearning/qmix_rnn.py (written against its version at commit 014b4f0)")
     return module
 
 
 def reference_config(a, updates: int) -> dict:
+    net = NetworkConfig()  # the mixer sizes ours uses
     return {
         "ENV_NAME": "HeuristicEnemySMAX", "MAP_NAME": a.scenario, "ENV_KWARGS": dict(ENV_KWARGS),
         "TOTAL_TIMESTEPS": updates * a.num_envs * a.rollout_steps, "NUM_ENVS": a.num_envs,
         "NUM_STEPS": a.rollout_steps, "BUFFER_SIZE": a.buffer_size,
         "BUFFER_BATCH_SIZE": a.batch_size, "HIDDEN_SIZE": a.hidden_size,
-        "MIXER_EMBEDDING_DIM": 16, "MIXER_HYPERNET_HIDDEN_DIM": 64, "MIXER_INIT_SCALE": 0.001,
+        "MIXER_EMBEDDING_DIM": net.mixer_embed_dim,
+        "MIXER_HYPERNET_HIDDEN_DIM": net.mixer_hypernet_hidden,
+        "MIXER_INIT_SCALE": net.mixer_init_scale,
         "EPS_START": 1.0, "EPS_FINISH": 0.05, "EPS_DECAY": 0.1, "MAX_GRAD_NORM": 10,
         "TARGET_UPDATE_INTERVAL": 1, "TAU": 0.1, "NUM_EPOCHS": a.gradient_steps,
         "LR": a.learning_rate, "LR_LINEAR_DECAY": False, "LEARNING_STARTS": 0, "GAMMA": 0.99,
