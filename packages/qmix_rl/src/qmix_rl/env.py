@@ -114,6 +114,29 @@ class TeamEnv:
         obs, state = self.env.reset(key)
         return self.team_obs(obs), obs["world_state"], self.avail_actions(state), state
 
+    def step_batch_auto_reset(self, keys: jax.Array, states, actions: jax.Array):
+        """`step(auto_reset=True)` vmapped over a batch of envs, with the same results bit
+        for bit but without paying for SMAX's reset on every step.
+
+        JaxMARL's auto-reset computes a fresh episode on every step and keeps it only where
+        the episode ended; that reset is about a fifth of a 2s3z step. Here the batch's
+        resets run only on steps where some env finished (about one step in five with 16
+        envs), with the key JaxMARL's `step` would have used for them."""
+        split = jax.vmap(jax.random.split)(keys)
+        step_keys, reset_keys = split[:, 0], split[:, 1]
+        stepped = jax.vmap(lambda k, s, a: self.step(k, s, a, auto_reset=False))(
+            step_keys, states, actions)
+        obs, world, avail, states, reward, done = stepped
+
+        def reset_finished(current):
+            fresh = jax.vmap(self.reset)(reset_keys)
+            keep_fresh = jax.vmap(lambda d, new, old: jax.lax.select(d, new, old))
+            return jax.tree.map(lambda new, old: keep_fresh(done, new, old), fresh, current)
+
+        obs, world, avail, states = jax.lax.cond(
+            jnp.any(done), reset_finished, lambda current: current, (obs, world, avail, states))
+        return obs, world, avail, states, reward, done
+
     def step(self, key: jax.Array, state, actions: jax.Array, auto_reset: bool):
         """One env step. `auto_reset=False` keeps the terminal state, which scoring needs
         to count survivors and wins of the first episode only."""

@@ -176,7 +176,7 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
     cfg.validate()
     tx = make_optimizer(cfg)
     n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
-    step_envs = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=True))
+    step_envs = team_env.step_batch_auto_reset
 
     def reset_envs(key) -> EnvCarry:
         obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(key, n_envs))
