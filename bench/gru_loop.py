@@ -1,10 +1,11 @@
-"""Time of the GRU's time loop at the thesis training size, against the gates-sliced layout.
+"""Time of the GRU layer at the thesis training size, against autodiff of the plain layout.
 
-`qmix_rl.gru` keeps one contiguous (T, B, H) array per gate in its loops. The reference here is
-the same forward loop with the three gates sliced out of one (T, B, 3H) array inside each step,
-the layout used before (same arithmetic). Both run interleaved in one process, four sequences
-per compiled call (as the 8 gradient steps of an update reuse their buffers), so that slow
-phases of a shared machine hit both alike; medians of `--repeats` calls.
+`qmix_rl.gru` keeps one contiguous (T, B, H) array per gate in its forward loop and has a
+hand-written backward pass (see its docstring). The reference here is the same arithmetic
+written plainly: the input projection to one (T, B, 3H) array, the gates sliced out of it
+inside each step, and autodiff for the backward pass. Both run interleaved in one process,
+four sequences per compiled call (as the 8 gradient steps of an update reuse their buffers),
+so that slow phases of a shared machine hit both alike; medians of `--repeats` calls.
 
     uv run python bench/gru_loop.py [--batch 160] [--hidden-size 256] [--repeats 7]
 """
@@ -17,14 +18,15 @@ import time
 import jax
 import jax.numpy as jnp
 
-from qmix_rl.gru import gru_sequence
+from qmix_rl.gru import gru_layer
 
 SEQUENCES_PER_CALL = 4
 
 
-def sliced_forward(gates_x, h0, w_h, b_hn, keep):
+def plain_gru(x, w_x, b_x, h0, w_h, b_hn, keep):
     """The reference layout: gates sliced from one (T, B, 3H) array inside the loop."""
     size = h0.shape[-1]
+    gates_x = x @ w_x + b_x
 
     def step(h, inputs):
         gx, k = inputs
@@ -42,9 +44,9 @@ def sliced_forward(gates_x, h0, w_h, b_hn, keep):
 def repeated(fn):
     """`fn` run SEQUENCES_PER_CALL times in one compiled call, each run depending on the last
     so that XLA cannot merge them."""
-    def call(gates_x, w_h):
+    def call(x, w_h):
         def body(_, acc):
-            return acc + 1e-9 * jnp.sum(fn(gates_x, w_h + acc * 1e-9)[-1])
+            return acc + 1e-9 * jnp.sum(fn(x, w_h + acc * 1e-9)[-1])
         return jax.lax.fori_loop(0, SEQUENCES_PER_CALL, body, jnp.float32(0.0))
     return jax.jit(call)
 
@@ -57,32 +59,43 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     t, b, h = a.steps, a.batch, a.hidden_size
-    keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    gates_x = jax.random.normal(keys[0], (t, b, 3 * h))
-    gates = (gates_x[..., :h], gates_x[..., h:2 * h], gates_x[..., 2 * h:])
+    keys = jax.random.split(jax.random.PRNGKey(0), 5)
+    x = jax.random.normal(keys[0], (t, b, h))
+    w_x = jax.random.normal(keys[4], (h, 3 * h)) / jnp.sqrt(h)
+    b_x = jnp.zeros((3 * h,))
     w_h = jax.random.normal(keys[1], (h, 3 * h)) / jnp.sqrt(h)
     b_hn = 0.1 * jax.random.normal(keys[2], (h,))
     keep = (jax.random.uniform(keys[3], (t, b)) > 0.05).astype(jnp.float32)
     h0 = jnp.zeros((b, h))
 
-    def loss(gates, w_h):
-        return jnp.sum(jnp.sin(gru_sequence(gates, h0, w_h, b_hn, keep)))
+    def ours(x, w_h):
+        return gru_layer(x, w_x, b_x, h0, w_h, b_hn, keep)
 
-    def grads(gates, w_h):
-        return jax.grad(loss, argnums=(0, 1))(gates, w_h)
+    def reference(x, w_h):
+        return plain_gru(x, w_x, b_x, h0, w_h, b_hn, keep)
 
+    def grads(fn):
+        # Gradients of every input a training step needs: inputs, both kernels.
+        def loss(x, w_x_, w_h):
+            return jnp.sum(jnp.sin(fn(x, w_x_, w_h)))
+
+        def grad_fn(x, w_h):
+            d_x, d_wx, d_wh = jax.grad(loss, argnums=(0, 1, 2))(x, w_x, w_h)
+            return d_wh + d_wx + jnp.sum(d_x)
+        return grad_fn
+
+    ours_full = grads(lambda x, wx, wh: gru_layer(x, wx, b_x, h0, wh, b_hn, keep))
+    reference_full = grads(lambda x, wx, wh: plain_gru(x, wx, b_x, h0, wh, b_hn, keep))
     cases = {
-        "forward, gates sliced in the loop (reference)": (
-            repeated(lambda g, w: sliced_forward(g, h0, w, b_hn, keep)), gates_x),
-        "forward, one array per gate (qmix_rl.gru)": (
-            repeated(lambda g, w: gru_sequence(g, h0, w, b_hn, keep)), gates),
-        "forward + backward (qmix_rl.gru)": (
-            repeated(lambda g, w: grads(g, w)[1]), gates),
+        "forward, plain layout (reference)": (repeated(reference), x),
+        "forward, qmix_rl.gru": (repeated(ours), x),
+        "forward + backward, autodiff of the plain layout (reference)": (
+            repeated(reference_full), x),
+        "forward + backward, qmix_rl.gru": (repeated(ours_full), x),
     }
-    ref = sliced_forward(gates_x, h0, w_h, b_hn, keep)
-    ours = gru_sequence(gates, h0, w_h, b_hn, keep)
-    print(f"T {t}, B {b}, H {h}; max |difference| of the two forward layouts: "
-          f"{float(jnp.max(jnp.abs(ref - ours))):.1e}")
+    print(f"T {t}, B {b}, H {h}; max |difference| of the two forward passes: "
+          f"{float(jnp.max(jnp.abs(reference(x, w_h) - ours(x, w_h)))):.1e}, of the gradients: "
+          f"{float(jnp.max(jnp.abs(reference_full(x, w_h) - ours_full(x, w_h)))):.1e}")
     times = {name: [] for name in cases}
     for fn, x in cases.values():
         jax.block_until_ready(fn(x, w_h))
@@ -95,7 +108,8 @@ def main() -> None:
     for name, ms in medians.items():
         print(f"{name}: {ms:.1f} ms per sequence")
     names = list(medians)
-    print(f"forward speed-up of the per-gate layout: {medians[names[0]] / medians[names[1]]:.2f}x")
+    print(f"forward speed-up: {medians[names[0]] / medians[names[1]]:.2f}x; "
+          f"forward + backward: {medians[names[2]] / medians[names[3]]:.2f}x")
 
 
 if __name__ == "__main__":

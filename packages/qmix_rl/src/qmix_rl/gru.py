@@ -1,18 +1,26 @@
-"""A GRU over whole sequences with a hand-written backward pass.
+"""A GRU layer over whole sequences (input projection and time loop) with a hand-written
+backward pass.
 
-Training time on a CPU is the GRU's time loop, and two things make a loop step slow there:
-the small matmuls, and element-wise work that XLA cannot vectorise well inside a loop.
+Training time on a CPU is the GRU's time loop and its weight gradients, and a few things make
+them slow there:
 - Autodiff of a scanned GRU does two matmuls per step on the way back (input gradient and
   weight gradient) plus the transcendental functions; here the backward loop does only the
-  input-gradient matmuls (one small one per gate) and the recurrent weight gradient is three
-  large matmuls after the loop, which run at close to the CPU's peak.
-- Every per-step input and output is its own contiguous (T, B, H) array, one per gate. Slicing
-  the gates out of one (T, B, 3H) array inside the loop made XLA's fused element-wise code
-  index element by element: the forward loop ran 1.5-1.7x slower for the same arithmetic
-  (`bench/gru_loop.py`).
+  input-gradient matmuls (one small one per gate), and the weight gradients are large
+  matmuls after the loop.
+- Those weight gradients contract over every (time, batch) row (20,480 at the thesis size)
+  into a small output, a shape CPU matmul kernels run at under half their usual rate. Against
+  the three gates' gradients side by side, a (rows, 3H) array, one product with a 3x wider
+  output recovers much of it: autodiff of three column-sliced products took 2.2x longer at
+  hidden 64. So the backward loop writes each step's gate gradients side by side, which also
+  saves concatenating them after the loop (5 % of the backward pass at hidden 256, 20 % at 64).
+- The forward loop reads each gate's input-side pre-activations as its own contiguous
+  (T, B, H) array. Slicing the gates out of one (T, B, 3H) array inside the loop made XLA's
+  fused element-wise code index element by element: the forward loop ran 1.5-1.7x slower for
+  the same arithmetic (`bench/gru_loop.py`). Writing side by side is not hit by this.
 
 The equations are flax's GRUCell's (reset gate applied to the hidden-side candidate, bias on
-that part only); gates are ordered r, z, n in the (H, 3H) recurrent kernel.
+that part only); gates are ordered r, z, n in the (in, 3H) input kernel and the (H, 3H)
+recurrent kernel.
 """
 
 from __future__ import annotations
@@ -25,9 +33,17 @@ import jax.numpy as jnp
 from qmix_rl.precision import product as _matmul
 
 
-def _gate_columns(w_h: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    size = w_h.shape[0]
-    return w_h[:, :size], w_h[:, size : 2 * size], w_h[:, 2 * size :]
+def _gate_columns(w: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    size = w.shape[1] // 3
+    return w[:, :size], w[:, size : 2 * size], w[:, 2 * size :]
+
+
+def input_gates(x, w_x, b_x, dtype=jnp.float32):
+    """The input-side pre-activations (r, z, n) of every step, each (T, B, H): three large
+    matmuls outside the time loop."""
+    size = w_x.shape[1] // 3
+    return tuple(_matmul(x, w, dtype) + b_x[i * size:(i + 1) * size]
+                 for i, w in enumerate(_gate_columns(w_x)))
 
 
 def _forward(gates_x, h0, w_h, b_hn, keep, dtype):
@@ -49,21 +65,24 @@ def _forward(gates_x, h0, w_h, b_hn, keep, dtype):
     return hs, (hp, r, z, n, u)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(5,))
-def gru_sequence(gates_x, h0, w_h, b_hn, keep, dtype=jnp.float32):
-    """Hidden states (T, B, H) of a GRU run over a sequence; see the module docstring.
-    gates_x is a tuple (r, z, n) of (T, B, H) arrays; `dtype` is the matmuls' input
-    precision (static)."""
-    return _forward(gates_x, h0, w_h, b_hn, keep, dtype)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def gru_layer(x, w_x, b_x, h0, w_h, b_hn, keep, dtype=jnp.float32):
+    """Hidden states (T, B, H) of a GRU run over inputs x (T, B, in) from h0 (B, H).
+
+    w_x (in, 3H) and b_x (3H,) project the inputs to the gates; w_h (H, 3H) is the recurrent
+    kernel and b_hn (H,) the bias of its candidate part; keep (T, B) is 0 where an episode
+    starts. `dtype` is the matmuls' input precision (static), in both passes."""
+    return _forward(input_gates(x, w_x, b_x, dtype), h0, w_h, b_hn, keep, dtype)[0]
 
 
-def _fwd(gates_x, h0, w_h, b_hn, keep, dtype):
-    hs, res = _forward(gates_x, h0, w_h, b_hn, keep, dtype)
-    return hs, (res, w_h, keep)
+def _fwd(x, w_x, b_x, h0, w_h, b_hn, keep, dtype):
+    hs, res = _forward(input_gates(x, w_x, b_x, dtype), h0, w_h, b_hn, keep, dtype)
+    return hs, (x, w_x, w_h, keep, res)
 
 
 def _bwd(dtype, saved, d_hs):
-    (hp, r, z, n, u), w_h, keep = saved
+    x, w_x, w_h, keep, (hp, r, z, n, u) = saved
+    size = hp.shape[-1]
     # Transposed per gate, once, outside the loop.
     w_rt, w_zt, w_nt = (w.T for w in _gate_columns(w_h))
 
@@ -78,17 +97,23 @@ def _bwd(dtype, saved, d_hs):
         d_az = d_z * z * (1.0 - z)
         d_hp = (d_h * z + _matmul(d_ar, w_rt, dtype) + _matmul(d_az, w_zt, dtype)
                 + _matmul(d_u, w_nt, dtype))
-        return d_hp * k[:, None], (d_ar, d_az, d_u, d_an)
+        # Side by side for the weight gradients (see the module docstring): the recurrent
+        # kernel's n part gets d_u, the input kernel's gets d_an.
+        return d_hp * k[:, None], (jnp.concatenate([d_ar, d_az, d_u], axis=-1),
+                                   jnp.concatenate([d_ar, d_az, d_an], axis=-1))
 
-    d_h0, (d_ar, d_az, d_u, d_an) = jax.lax.scan(
+    d_h0, (d_hidden_gates, d_input_gates) = jax.lax.scan(
         step, jnp.zeros_like(hp[0]), (d_hs, hp, r, z, n, u, keep), reverse=True
     )
-    size = hp.shape[-1]
-    flat_hp_t = hp.reshape(-1, size).T
-    d_w = jnp.concatenate(
-        [_matmul(flat_hp_t, d.reshape(-1, size), dtype) for d in (d_ar, d_az, d_u)], axis=1)
-    d_b = jnp.sum(d_u.reshape(-1, size), axis=0)
-    return (d_ar, d_az, d_an), d_h0, d_w, d_b, jnp.zeros_like(keep)
+    d_hidden_gates = d_hidden_gates.reshape(-1, 3 * size)
+    d_input_gates = d_input_gates.reshape(-1, 3 * size)
+    d_w_h = _matmul(hp.reshape(-1, size).T, d_hidden_gates, dtype)
+    d_b_hn = jnp.sum(d_hidden_gates[:, 2 * size:], axis=0)
+    flat_x = x.reshape(-1, x.shape[-1])
+    d_w_x = _matmul(flat_x.T, d_input_gates, dtype)
+    d_b_x = jnp.sum(d_input_gates, axis=0)
+    d_x = _matmul(d_input_gates, w_x.T, dtype).astype(x.dtype).reshape(x.shape)
+    return d_x, d_w_x, d_b_x, d_h0, d_w_h, d_b_hn, jnp.zeros_like(keep)
 
 
-gru_sequence.defvjp(_fwd, _bwd)
+gru_layer.defvjp(_fwd, _bwd)

@@ -12,25 +12,23 @@ import numpy as np
 
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
-from qmix_rl.gru import gru_sequence
-from qmix_rl.precision import dense_dot_general, matmul
+from qmix_rl.gru import gru_layer
+from qmix_rl.precision import dense_dot_general
 
 
 class GateInputs(nn.Module):
-    """The GRU's input-side projection: a Dense layer to 3H features (r, z, n parts, with
-    biases), returned as three (..., H) arrays so that the time loop reads each gate
-    contiguously (see gru.py). Params are a Dense layer's: kernel (in, 3H), bias (3H,)."""
+    """The params of the GRU's input-side projection, a Dense layer's (kernel (in, 3H) with
+    r, z, n column blocks, bias (3H,)); gru_layer applies them, so that its backward pass
+    covers the projection too (see gru.py)."""
 
     hidden_size: int
-    matmul_dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def __call__(self, in_features: int) -> tuple[jax.Array, jax.Array]:
         h = self.hidden_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], 3 * h))
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (in_features, 3 * h))
         bias = self.param("bias", nn.initializers.zeros_init(), (3 * h,))
-        return tuple(matmul(x, kernel[:, i * h:(i + 1) * h], self.matmul_dtype)
-                     + bias[i * h:(i + 1) * h] for i in range(3))
+        return kernel, bias
 
 
 class AgentQNetwork(nn.Module):
@@ -56,12 +54,12 @@ class AgentQNetwork(nn.Module):
         dense = nn.Dense if dtype == jnp.float32 else partial(
             nn.Dense, dot_general=dense_dot_general(dtype))
         x = nn.relu(dense(h_size, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(obs))
-        gates_x = GateInputs(h_size, dtype, name="gru_input")(x)
+        w_x, b_x = GateInputs(h_size, name="gru_input")(x.shape[-1])
         w_h = self.param("gru_hidden_kernel", nn.initializers.orthogonal(), (h_size, 3 * h_size))
         b_hn = self.param("gru_hidden_bias_n", nn.initializers.zeros_init(), (h_size,))
 
         keep = 1.0 - resets.astype(x.dtype)
-        hs = gru_sequence(gates_x, hidden, w_h, b_hn, keep, dtype)
+        hs = gru_layer(x, w_x, b_x, hidden, w_h, b_hn, keep, jnp.dtype(dtype))
         hidden = hs[-1]
         q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0))(hs)
         return hidden, q
