@@ -120,8 +120,8 @@ class TeamEnv:
 
         JaxMARL's auto-reset computes a fresh episode on every step and keeps it only where
         the episode ended; that reset is about a fifth of a 2s3z step. Here the batch's
-        resets run only on steps where some env finished (about one step in five with 16
-        envs), with the key JaxMARL's `step` would have used for them."""
+        resets run only on steps where some env finished (one step in four or five with 16
+        envs on 2s3z), with the keys JaxMARL's `step` would have used for them."""
         split = jax.vmap(jax.random.split)(keys)
         step_keys, reset_keys = split[:, 0], split[:, 1]
         stepped = jax.vmap(lambda k, s, a: self.step(k, s, a, auto_reset=False))(
