@@ -93,9 +93,12 @@ def main() -> None:
             repeated(reference_full), x),
         "forward + backward, qmix_rl.gru": (repeated(ours_full), x),
     }
-    print(f"T {t}, B {b}, H {h}; max |difference| of the two forward passes: "
-          f"{float(jnp.max(jnp.abs(reference(x, w_h) - ours(x, w_h)))):.1e}, of the gradients: "
-          f"{float(jnp.max(jnp.abs(reference_full(x, w_h) - ours_full(x, w_h)))):.1e}")
+    def relative_difference(a, b):
+        return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+    print(f"T {t}, B {b}, H {h}; largest difference relative to the largest value, forward: "
+          f"{relative_difference(ours(x, w_h), reference(x, w_h)):.1e}, gradients: "
+          f"{relative_difference(ours_full(x, w_h), reference_full(x, w_h)):.1e}")
     times = {name: [] for name in cases}
     for fn, x in cases.values():
         jax.block_until_ready(fn(x, w_h))
