@@ -37,6 +37,20 @@ def timed(fn, *args, repeat=3):
     return (time.perf_counter() - start) / repeat
 
 
+def timed_in_one_call(step, carry, *inputs, repeat=3):
+    """Seconds per `step(carry, *inputs) -> carry`, run `repeat` times in one compiled call.
+
+    XLA allocates a call's temporary buffers afresh, and first touches of fresh pages are
+    expensive here (a few microseconds each): a call of its own would charge the hundreds of MB of
+    gradient-step activations to every call, which the training loop, with many updates
+    per call, pays once."""
+    run = jax.jit(lambda c, xs: jax.lax.fori_loop(0, repeat, lambda _, c: step(c, *xs), c))
+    jax.block_until_ready(run(carry, inputs))
+    start = time.perf_counter()
+    jax.block_until_ready(run(carry, inputs))
+    return (time.perf_counter() - start) / repeat
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="2s3z")
@@ -73,8 +87,15 @@ def main() -> None:
     collect_s = timed(trainer.collect, state.params, state.envs, jax.random.PRNGKey(1), 0.1)
     tx = make_optimizer(cfg)
     minibatches = sample(state.buffer, jax.random.PRNGKey(2), (cfg.gradient_steps, cfg.batch_size))
-    grad_fn = jax.jit(lambda p, t, o, b: gradient_updates(p, t, o, b, nets, cfg.loss, tx))
-    grad_s = timed(grad_fn, state.params, state.target_params, state.opt_state, minibatches)
+
+    def grad_step(carry, target_params, minibatches):
+        params, opt_state = carry
+        params, opt_state, _ = gradient_updates(params, target_params, opt_state, minibatches,
+                                                nets, cfg.loss, tx)
+        return params, opt_state
+
+    grad_s = timed_in_one_call(grad_step, (state.params, state.opt_state), state.target_params,
+                               minibatches)
     t, b, n = cfg.rollout_steps, cfg.batch_size, team_env.spec.num_agents
     h, d, act = cfg.network.hidden_size, team_env.spec.obs_size, team_env.spec.num_actions
     # Agent-network matmul FLOPs of one forward pass over a minibatch; a gradient step is

@@ -1,10 +1,11 @@
-"""Seconds to render one 100-step 2s3z episode as a GIF: ours (playstyle_eval.render) cold,
+"""Seconds to render one 2s3z episode as a GIF: ours (playstyle_eval.render) cold,
 compilation included, and warm; and JaxMARL's stock SMAXVisualizer on the same episode.
 
-The episode is the bundled seed policy's (`builtin:2s3z`) greedy episode for `--seed`,
-which lasts the full 100 env steps. The stock visualiser needs ~11 s per env step here,
+The episode is the bundled seed policy's (`builtin:2s3z`) greedy episode for `--seed`; its
+length depends on the policy (65 env steps for the policy bundled in December 2026), so the
+speed-ups compare seconds per env step. The stock visualiser needs ~9 s per env step here,
 so it is timed on the first `--stock-steps` env steps (after one untimed warm-up step
-that compiles what it uses) and extrapolated to 100 steps.
+that compiles what it uses) and extrapolated to a 100-step episode (SMAX's limit).
 
     uv run python bench/render_speed.py [--stock-steps 3] [--size 480]
 """
@@ -123,14 +124,14 @@ def run(a: argparse.Namespace, out: Path) -> None:
         print(f"  same env states as ours (max position difference {same:.1e}); its ticks "
               f"use the key split of its expand_state_seq, so enemy moves inside a step "
               f"may differ, not the work")
-        print(f"speed-up per 100-step episode: {100 * per_step / t_warm:.0f}x warm, "
-              f"{100 * per_step / t_cold:.0f}x cold")
+        print(f"speed-up per env step: {per_step * steps2 / t_warm:.0f}x warm, "
+              f"{per_step * steps / t_cold:.0f}x cold")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seed", type=int, default=8, help="episode key (a 100-step one)")
-    ap.add_argument("--seed2", type=int, default=109, help="warm call's key (also 100 steps)")
+    ap.add_argument("--seed", type=int, default=8, help="episode key")
+    ap.add_argument("--seed2", type=int, default=109, help="warm call's key")
     ap.add_argument("--size", type=int, default=480)
     ap.add_argument("--ticks-per-frame", type=int, default=DEFAULT_TICKS_PER_FRAME)
     ap.add_argument("--stock-steps", type=int, default=3, help="0 skips the stock visualiser")
