@@ -53,6 +53,25 @@ def reset_peak() -> None:
         pass
 
 
+def timed_in_one_call(fn, args, key, repeat: int = 3) -> float:
+    """Seconds per `fn(*args, key)`, run `repeat` times (other keys) inside one compiled call.
+
+    As in the chunk itself: a call of its own would allocate its temporary buffers afresh,
+    and first touches of fresh pages are expensive here. Every output leaf feeds the result,
+    so that nothing the loop needs is left out."""
+    def run(args, key):
+        def body(i, acc):
+            out = fn(*args, jax.random.fold_in(key, i))
+            return acc + 1e-30 * sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(out))
+        return jax.lax.fori_loop(0, repeat, body, jnp.float32(0.0))
+
+    run = jax.jit(run)
+    jax.block_until_ready(run(args, key))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(args, key))
+    return (time.perf_counter() - t0) / repeat
+
+
 def replay_from(run_dir: Path, emitter_state, chunk: int = 250):
     """The emitter state with its buffer holding another run's stored episodes, read a slice
     at a time so that loading does not raise the peak memory this bench reports."""
@@ -140,21 +159,9 @@ def main() -> None:
     pg_state = emitter_state.emitter_states[0]
     example = jax.tree.map(lambda x: x[0], pg_state.buffer.data)
     pg = QmixPGEmitter(cfg.emitter, ev.nets, cfg.loss, example)
-    emit = jax.jit(pg.emit)
-    jax.block_until_ready(emit(repertoire, pg_state, key))
-    t0 = time.perf_counter()
-    for i in range(3):
-        out = emit(repertoire, pg_state, jax.random.fold_in(key, i))
-    jax.block_until_ready(out)
-    t_pg = (time.perf_counter() - t0) / 3
-
+    t_pg = timed_in_one_call(pg.emit, (repertoire, pg_state), key)
     batch = jax.tree.map(lambda x: x[: cfg.emitter.batch_size], repertoire.genotypes)
-    jax.block_until_ready(ev.score(batch, key))
-    t0 = time.perf_counter()
-    for i in range(3):
-        out = ev.score(batch, jax.random.fold_in(key, i))
-    jax.block_until_ready(out)
-    t_score = (time.perf_counter() - t0) / 3
+    t_score = timed_in_one_call(ev.score, (batch,), key)
 
     steps = cfg.env_steps_per_iteration(ev.team_env.spec.max_steps)
     rss = peak_gib()
@@ -184,7 +191,8 @@ def main() -> None:
           f"{flops / t_pg / 1e9:.0f} GFLOP/s on {steps_per_minibatch:,.0f} lane steps per "
           f"minibatch (unpacked: {shapes[-1]:,})")
     print(f"  scoring {cfg.emitter.batch_size} x {a.num_envs} episodes: {t_score:.2f} s")
-    print(f"  rest (GA, buffer insert, repertoire): {max(per_iteration - t_pg - t_score, 0):.2f} s")
+    print(f"  rest (GA, buffer insert, repertoire; by difference, so it carries the timing "
+          f"noise): {per_iteration - t_pg - t_score:.2f} s")
     print(f"coverage after {a.iterations + 1} iterations: {float(m['coverage'][-1]):.0f}%")
     print(f"peak resident memory: {rss_loop:.2f} GiB after the loop, {rss:.2f} GiB at the end "
           f"(the breakdown compiles and runs extra copies)")
