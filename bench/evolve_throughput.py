@@ -33,6 +33,7 @@ from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory
 from qmix_rl.packing import fits, packed_levels
 from qmix_rl.replay import Segment, add, sample
+from timing import timed_in_one_call
 
 
 def peak_gib() -> float:
@@ -51,25 +52,6 @@ def reset_peak() -> None:
             f.write("5")
     except OSError:
         pass
-
-
-def timed_in_one_call(fn, args, key, repeat: int = 3) -> float:
-    """Seconds per `fn(*args, key)`, run `repeat` times (other keys) inside one compiled call.
-
-    As in the chunk itself: a call of its own would allocate its temporary buffers afresh,
-    and first touches of fresh pages are expensive here. Every output leaf feeds the result,
-    so that nothing the loop needs is left out."""
-    def run(args, key):
-        def body(i, acc):
-            out = fn(*args, jax.random.fold_in(key, i))
-            return acc + 1e-30 * sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(out))
-        return jax.lax.fori_loop(0, repeat, body, jnp.float32(0.0))
-
-    run = jax.jit(run)
-    jax.block_until_ready(run(args, key))
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(args, key))
-    return (time.perf_counter() - t0) / repeat
 
 
 def replay_from(run_dir: Path, emitter_state, chunk: int = 250):

@@ -26,29 +26,7 @@ from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import sample
 from qmix_rl.memory import release_free_memory
 from qmix_rl.train import compile_updates, gradient_updates, make_optimizer, make_pretrainer
-
-
-def timed(fn, *args, repeat=3):
-    jax.block_until_ready(fn(*args))
-    start = time.perf_counter()
-    for _ in range(repeat):
-        out = fn(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - start) / repeat
-
-
-def timed_in_one_call(step, carry, *inputs, repeat=3):
-    """Seconds per `step(carry, *inputs) -> carry`, run `repeat` times in one compiled call.
-
-    XLA allocates a call's temporary buffers afresh, and first touches of fresh pages are
-    expensive here (a few microseconds each): a call of its own would charge the hundreds of MB of
-    gradient-step activations to every call, which the training loop, with many updates
-    per call, pays once."""
-    run = jax.jit(lambda c, xs: jax.lax.fori_loop(0, repeat, lambda _, c: step(c, *xs), c))
-    jax.block_until_ready(run(carry, inputs))
-    start = time.perf_counter()
-    jax.block_until_ready(run(carry, inputs))
-    return (time.perf_counter() - start) / repeat
+from timing import timed_in_one_call
 
 
 def main() -> None:
@@ -84,18 +62,18 @@ def main() -> None:
     # The loop's own peak, before the separately compiled timing functions below add theirs.
     loop_peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
-    collect_s = timed(trainer.collect, state.params, state.envs, jax.random.PRNGKey(1), 0.1)
+    collect_s = timed_in_one_call(lambda p, e, k: trainer.collect(p, e, k, 0.1),
+                                  (state.params, state.envs), jax.random.PRNGKey(1))
     tx = make_optimizer(cfg)
-    minibatches = sample(state.buffer, jax.random.PRNGKey(2), (cfg.gradient_steps, cfg.batch_size))
 
-    def grad_step(carry, target_params, minibatches):
-        params, opt_state = carry
-        params, opt_state, _ = gradient_updates(params, target_params, opt_state, minibatches,
-                                                nets, cfg.loss, tx)
-        return params, opt_state
+    def gradient_steps(params, target_params, opt_state, buffer, key):
+        # One update's gradient steps, their minibatches sampled as the loop does.
+        minibatches = sample(buffer, key, (cfg.gradient_steps, cfg.batch_size))
+        return gradient_updates(params, target_params, opt_state, minibatches, nets, cfg.loss, tx)
 
-    grad_s = timed_in_one_call(grad_step, (state.params, state.opt_state), state.target_params,
-                               minibatches)
+    grad_s = timed_in_one_call(
+        gradient_steps, (state.params, state.target_params, state.opt_state, state.buffer),
+        jax.random.PRNGKey(2))
     t, b, n = cfg.rollout_steps, cfg.batch_size, team_env.spec.num_agents
     h, d, act = cfg.network.hidden_size, team_env.spec.obs_size, team_env.spec.num_actions
     # Agent-network matmul FLOPs of one forward pass over a minibatch; a gradient step is
