@@ -86,7 +86,8 @@ def main() -> None:
           f"{a.matmul_dtype} matmuls")
     print(f"env steps/s (training loop): {cfg.steps_per_update / per_update:,.0f}")
     print(f"seconds per update: {per_update:.3f} (collect {collect_s:.3f}, "
-          f"gradient steps {grad_s:.3f}, rest {per_update - collect_s - grad_s:.3f})")
+          f"gradient steps with their sampling {grad_s:.3f}, "
+          f"rest {per_update - collect_s - grad_s:.3f})")
     print(f"gradient-step agent-net GFLOP/s: {gflops:.1f}")
     print(f"peak resident memory: {loop_peak_gib:.2f} GiB for the training loop as `qd "
           f"pretrain` runs it, {peak_gib:.2f} GiB with this script's timing functions")
