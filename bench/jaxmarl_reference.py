@@ -38,10 +38,8 @@ import jax
 import numpy as np
 
 from qmix_rl.config import NetworkConfig, PretrainConfig
-from qmix_rl.env import ENV_KWARGS, TeamEnv
-from qmix_rl.memory import release_free_memory
-from qmix_rl.networks import TeamNetworks
-from qmix_rl.train import compile_updates, make_pretrainer
+from qmix_rl.env import ENV_KWARGS
+from timing import warm_pretraining_loop
 
 
 def load_reference(path: Path):
@@ -123,16 +121,8 @@ def main() -> None:
         learning_rate=a.learning_rate, learning_starts=0,
         network=NetworkConfig(hidden_size=a.hidden_size), train_matmul_dtype=a.matmul_dtype,
     )
-    team_env = TeamEnv(cfg.scenario)
-    trainer = make_pretrainer(cfg, team_env, TeamNetworks(team_env.spec, cfg.network,
-                                                          cfg.train_matmul_dtype))
     start = time.perf_counter()
-    run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, key))
-    state = trainer.init(key)
-    release_free_memory()
-    for n in (2, 1):  # warm-up; with learning_starts 0 ours samples from the first update
-        state, _ = run_updates(state, n)
-    jax.block_until_ready(state)
+    _, _, run_updates, state = warm_pretraining_loop(cfg, key)
     print(f"ours: compiled and warmed up in {time.perf_counter() - start:.0f} s", flush=True)
 
     ref_rates, our_rates = [], []

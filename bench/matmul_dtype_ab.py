@@ -19,10 +19,7 @@ import jax
 import numpy as np
 
 from qmix_rl.config import NetworkConfig, PretrainConfig
-from qmix_rl.env import TeamEnv
-from qmix_rl.memory import release_free_memory
-from qmix_rl.networks import TeamNetworks
-from qmix_rl.train import compile_updates, make_pretrainer
+from timing import warm_pretraining_loop
 
 DTYPES = ("float32", "bfloat16")
 
@@ -43,13 +40,7 @@ def main() -> None:
             learning_rate=a.learning_rate, network=NetworkConfig(hidden_size=a.hidden_size),
             train_matmul_dtype=dtype,
         )
-        team_env = TeamEnv(cfg.scenario)
-        trainer = make_pretrainer(cfg, team_env, TeamNetworks(team_env.spec, cfg.network, dtype))
-        run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
-        state = trainer.init(jax.random.PRNGKey(0))
-        release_free_memory()
-        state, _ = run_updates(state, 2)  # warm-up
-        jax.block_until_ready(state)
+        _, _, run_updates, state = warm_pretraining_loop(cfg, jax.random.PRNGKey(0))
         loops[dtype] = {"run": run_updates, "state": state, "rates": [],
                         "steps": cfg.steps_per_update * a.updates}
     for r in range(a.rounds):

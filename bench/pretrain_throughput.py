@@ -21,12 +21,9 @@ import jax
 from qmix_rl.checkpoint import save_state
 from qmix_rl.config import NetworkConfig, PretrainConfig
 from qmix_rl.pretrain import TRAIN_STATE_FILE, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION
-from qmix_rl.env import TeamEnv
-from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import sample
-from qmix_rl.memory import release_free_memory
-from qmix_rl.train import compile_updates, gradient_updates, make_optimizer, make_pretrainer
-from timing import timed_in_one_call
+from qmix_rl.train import gradient_updates, make_optimizer
+from timing import timed_in_one_call, warm_pretraining_loop
 
 
 def main() -> None:
@@ -45,16 +42,7 @@ def main() -> None:
         batch_size=a.batch_size, buffer_size=a.buffer_size, learning_starts=0,
         network=NetworkConfig(hidden_size=a.hidden_size), train_matmul_dtype=a.matmul_dtype,
     )
-    team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
-    trainer = make_pretrainer(cfg, team_env, nets)
-    # As `qd pretrain` does: compile before the replay buffer exists.
-    run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
-    state = trainer.init(jax.random.PRNGKey(0))
-    release_free_memory()
-    for n in (2, 1):  # warm-up, then the steady-state call
-        state, _ = run_updates(state, n)
-    jax.block_until_ready(state)
+    trainer, nets, run_updates, state = warm_pretraining_loop(cfg, jax.random.PRNGKey(0))
     start = time.perf_counter()
     state, _ = run_updates(state, a.updates)
     jax.block_until_ready(state)
@@ -74,8 +62,8 @@ def main() -> None:
     grad_s = timed_in_one_call(
         gradient_steps, (state.params, state.target_params, state.opt_state, state.buffer),
         jax.random.PRNGKey(2))
-    t, b, n = cfg.rollout_steps, cfg.batch_size, team_env.spec.num_agents
-    h, d, act = cfg.network.hidden_size, team_env.spec.obs_size, team_env.spec.num_actions
+    t, b, n = cfg.rollout_steps, cfg.batch_size, nets.spec.num_agents
+    h, d, act = cfg.network.hidden_size, nets.spec.obs_size, nets.spec.num_actions
     # Agent-network matmul FLOPs of one forward pass over a minibatch; a gradient step is
     # about 3x (forward + backward) for the online net plus 1x for the target net.
     fwd = 2 * t * b * n * (d * h + 2 * h * 3 * h + h * act)

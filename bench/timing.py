@@ -1,5 +1,5 @@
-"""Timing shared by the bench scripts (imported as `timing`: a script's own folder is on
-`sys.path` when it runs as `python bench/<script>.py`)."""
+"""Timing, and the pretraining loop's warm-up, shared by the bench scripts (imported as
+`timing`: a script's own folder is on `sys.path` when it runs as `python bench/<script>.py`)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,12 @@ import time
 
 import jax
 import jax.numpy as jnp
+
+from qmix_rl.config import PretrainConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.memory import release_free_memory
+from qmix_rl.networks import TeamNetworks
+from qmix_rl.train import compile_updates, make_pretrainer
 
 
 def timed_in_one_call(fn, args, key, repeat: int = 3) -> float:
@@ -29,3 +35,19 @@ def timed_in_one_call(fn, args, key, repeat: int = 3) -> float:
     start = time.perf_counter()
     jax.block_until_ready(run(args, key))
     return (time.perf_counter() - start) / repeat
+
+
+def warm_pretraining_loop(cfg: PretrainConfig, key: jax.Array):
+    """The `qd pretrain` update loop for `cfg`, compiled and warmed up as `qd pretrain` sets it
+    up (compiled before the replay buffer exists, the compiler's freed memory handed back), so
+    the next call is a steady-state one. Returns (trainer, nets, run_updates, state)."""
+    team_env = TeamEnv(cfg.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
+    trainer = make_pretrainer(cfg, team_env, nets)
+    run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, key))
+    state = trainer.init(key)
+    release_free_memory()
+    for n in (2, 1):  # the second call runs on the state the first one donated back
+        state, _ = run_updates(state, n)
+    jax.block_until_ready(state)
+    return trainer, nets, run_updates, state
