@@ -10,7 +10,7 @@ imported, not copied, and run with its own `make_train`:
     git clone https://github.com/FLAIROx/JaxMARL /tmp/JaxMARL
     uv run --group jaxmarl-reference python bench/jaxmarl_reference.py \\
         --qmix-script /tmp/JaxMARL/baselines/QLearning/qmix_rnn.py \\
-        [--hidden-size 64 --gradient-steps 2] [--matmul-dtype bfloat16] [--rounds 4]
+        [--hidden-size 64 --gradient-steps 2] [--matmul-dtype float32] [--rounds 4]
 
 The `jaxmarl-reference` dependency group adds flashbax, the reference's replay buffer. The
 script also imports wandb, hydra and omegaconf for logging and its command line, which
@@ -37,13 +37,30 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from qmix_rl.config import NetworkConfig, PretrainConfig
+from qmix_rl.config import MATMUL_DTYPES, NetworkConfig, PretrainConfig
 from qmix_rl.env import ENV_KWARGS
 from timing import warm_pretraining_loop
 
 
+def add_config_args(ap: argparse.ArgumentParser) -> None:
+    """The script's path and the configuration options, shared with jaxmarl_curve.py; the
+    defaults are the thesis configuration."""
+    ap.add_argument("--qmix-script", type=Path, required=True,
+                    help="JaxMARL's baselines/QLearning/qmix_rnn.py")
+    ap.add_argument("--scenario", default="2s3z")
+    ap.add_argument("--hidden-size", type=int, default=256)
+    ap.add_argument("--num-envs", type=int, default=16)
+    ap.add_argument("--rollout-steps", type=int, default=128)
+    ap.add_argument("--gradient-steps", type=int, default=8)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--buffer-size", type=int, default=5000)
+    ap.add_argument("--learning-rate", type=float, default=5e-5)
+
+
 def load_reference(path: Path):
     """Import JaxMARL's qmix_rnn.py, with stand-ins for its logging/CLI-only imports."""
+    if not path.is_file():
+        sys.exit(f"--qmix-script {path}: no such file")
     for name in ("wandb", "hydra", "omegaconf"):
         if importlib.util.find_spec(name) is None:
             stub = types.ModuleType(name)
@@ -85,23 +102,13 @@ def reference_config(a, updates: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--qmix-script", type=Path, required=True,
-                    help="JaxMARL's baselines/QLearning/qmix_rnn.py")
-    ap.add_argument("--scenario", default="2s3z")
-    ap.add_argument("--hidden-size", type=int, default=256)
-    ap.add_argument("--num-envs", type=int, default=16)
-    ap.add_argument("--rollout-steps", type=int, default=128)
-    ap.add_argument("--gradient-steps", type=int, default=8)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--buffer-size", type=int, default=5000)
-    ap.add_argument("--learning-rate", type=float, default=5e-5)
-    ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
-                    help="ours only; the reference multiplies in float32")
+    add_config_args(ap)
+    ap.add_argument("--matmul-dtype", default="auto", choices=MATMUL_DTYPES,
+                    help="ours only, default `qd pretrain`'s; the reference multiplies in "
+                         "float32")
     ap.add_argument("--updates", type=int, default=3, help="timed updates per round (K)")
     ap.add_argument("--rounds", type=int, default=4)
     a = ap.parse_args()
-    if not a.qmix_script.is_file():
-        sys.exit(f"--qmix-script {a.qmix_script}: no such file")
     steps = a.num_envs * a.rollout_steps * a.updates
 
     ref = load_reference(a.qmix_script)
@@ -120,7 +127,7 @@ def main() -> None:
         gradient_steps=a.gradient_steps, batch_size=a.batch_size, buffer_size=a.buffer_size,
         learning_rate=a.learning_rate, learning_starts=0,
         network=NetworkConfig(hidden_size=a.hidden_size), train_matmul_dtype=a.matmul_dtype,
-    )
+    ).resolved()
     start = time.perf_counter()
     _, _, run_updates, state = warm_pretraining_loop(cfg, key)
     print(f"ours: compiled and warmed up in {time.perf_counter() - start:.0f} s", flush=True)
@@ -142,7 +149,7 @@ def main() -> None:
               flush=True)
     print(f"config: {a.scenario}, hidden {a.hidden_size}, {a.num_envs} envs x "
           f"{a.rollout_steps} steps, {a.gradient_steps} gradient steps of batch "
-          f"{a.batch_size}; ours in {a.matmul_dtype}")
+          f"{a.batch_size}; ours in {cfg.train_matmul_dtype}")
     print(f"median env steps/s: JaxMARL {np.median(ref_rates):,.0f}, ours "
           f"{np.median(our_rates):,.0f}; median ratio "
           f"{np.median(np.array(our_rates) / np.array(ref_rates)):.2f}")

@@ -5,7 +5,10 @@ batch 32, replay of 5000 segments). Compilation is excluded: two warm-up chunks 
 times one save of the resumable train state (`qd pretrain` writes it at every test).
 
     uv run python bench/pretrain_throughput.py [--hidden-size 64 --gradient-steps 2] [--updates 5]
-        [--matmul-dtype bfloat16]
+        [--matmul-dtype float32|bfloat16]
+
+`--matmul-dtype` defaults to `qd pretrain`'s "auto" (bfloat16 on a CPU with native bfloat16
+products from hidden 128 up, float32 elsewhere); the figures name what it resolved to.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from pathlib import Path
 import jax
 
 from qmix_rl.checkpoint import save_state
-from qmix_rl.config import NetworkConfig, PretrainConfig
+from qmix_rl.config import MATMUL_DTYPES, NetworkConfig, PretrainConfig
 from qmix_rl.pretrain import TRAIN_STATE_FILE, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION
 from qmix_rl.replay import sample
 from qmix_rl.train import gradient_updates, make_optimizer
@@ -35,13 +38,13 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--buffer-size", type=int, default=5000)
     ap.add_argument("--updates", type=int, default=5)
-    ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
+    ap.add_argument("--matmul-dtype", default="auto", choices=MATMUL_DTYPES)
     a = ap.parse_args()
     cfg = PretrainConfig(
         scenario=a.scenario, num_envs=a.num_envs, gradient_steps=a.gradient_steps,
         batch_size=a.batch_size, buffer_size=a.buffer_size, learning_starts=0,
         network=NetworkConfig(hidden_size=a.hidden_size), train_matmul_dtype=a.matmul_dtype,
-    )
+    ).resolved()
     trainer, nets, run_updates, state = warm_pretraining_loop(cfg, jax.random.PRNGKey(0))
     start = time.perf_counter()
     state, _ = run_updates(state, a.updates)
@@ -71,7 +74,7 @@ def main() -> None:
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"config: {a.scenario}, hidden {h}, {cfg.num_envs} envs x {t} steps, "
           f"{cfg.gradient_steps} gradient steps of batch {b}, buffer {cfg.buffer_size}, "
-          f"{a.matmul_dtype} matmuls")
+          f"{cfg.train_matmul_dtype} matmuls")
     print(f"env steps/s (training loop): {cfg.steps_per_update / per_update:,.0f}")
     print(f"seconds per update: {per_update:.3f} (collect {collect_s:.3f}, "
           f"gradient steps with their sampling {grad_s:.3f}, "

@@ -1,5 +1,7 @@
 """End-to-end CLI behaviour as a user sees it: exit codes, messages, files."""
 
+import json
+
 import pytest
 from typer.testing import CliRunner
 
@@ -18,7 +20,7 @@ TINY = ["--hidden-size", "32", "--num-envs", "8", "--test-envs", "16", "--test-e
         (["--total-steps", "lots"], "--total-steps must be a number"),
         (["--num-envs", "0"], "num_envs must be a positive integer"),
         (["--test-every", "2"], "test_every"),
-        (["--matmul-dtype", "float64"], "train_matmul_dtype must be one of float32, bfloat16"),
+        (["--matmul-dtype", "float64"], "train_matmul_dtype must be one of auto, float32, bfloat16"),
     ],
 )
 def test_bad_options_fail_cleanly(args, message, tmp_path):
@@ -36,6 +38,8 @@ def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
     assert result.exit_code == 0, result.output
     for name in ("policy.safetensors", "config.json", "learning_curve.csv", "learning_curve.png"):
         assert (out / name).stat().st_size > 0
+    # The default "auto" matmul dtype is recorded as what it meant (float32 at this size).
+    assert json.loads((out / "config.json").read_text())["train_matmul_dtype"] == "float32"
     lines = (out / "learning_curve.csv").read_text().splitlines()
     assert lines[0] == "env_steps,test_return,test_win_rate,loss,wall_time"
     assert len(lines) == 1 + 3  # the untrained test plus one every 50 %
@@ -60,7 +64,7 @@ def test_help_shows_an_example():
         (["--batch-size", "2", "--pg-offspring", "3"], "--batch-size (2) must be at least"),
         (["--random-init", "0"], "initial population is empty"),
         (["--total-steps", "100"], "less than one iteration"),
-        (["--matmul-dtype", "half"], "train_matmul_dtype must be one of float32, bfloat16"),
+        (["--matmul-dtype", "half"], "train_matmul_dtype must be one of auto, float32, bfloat16"),
     ],
 )
 def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_path):

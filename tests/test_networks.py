@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from qmix_rl.networks import AgentQNetwork
 
@@ -111,3 +112,22 @@ def test_agent_network_matches_flax_gru_cell_and_its_autodiff_gradients():
     ref = jax.grad(objective(reference), (0, 1))(params, hidden0)
     for got, want in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "name, hidden, backend, flags, expected",
+    [
+        ("auto", 256, "cpu", {"avx2", "avx512f", "avx512_bf16"}, "bfloat16"),
+        ("auto", 128, "cpu", {"amx_bf16"}, "bfloat16"),
+        ("auto", 64, "cpu", {"avx512_bf16", "amx_bf16"}, "float32"),  # too small to pay
+        ("auto", 256, "cpu", {"avx2", "avx512f"}, "float32"),  # no native bfloat16
+        ("auto", 256, "gpu", {"avx512_bf16"}, "float32"),
+        ("float32", 256, "cpu", {"avx512_bf16"}, "float32"),  # explicit choices stay
+        ("bfloat16", 32, "cpu", set(), "bfloat16"),
+    ],
+)
+def test_auto_matmul_dtype_picks_bfloat16_only_where_it_pays(name, hidden, backend, flags,
+                                                               expected):
+    from qmix_rl.precision import resolve_matmul_dtype
+
+    assert resolve_matmul_dtype(name, hidden, backend=backend, flags=flags) == expected

@@ -51,8 +51,9 @@ def evolve(
         True, help="Pack each PG minibatch's episodes back to back, skipping their padding "
                    "(same gradients; --no-packing for GPUs, where long lanes cost latency)."),
     matmul_dtype: str = typer.Option(
-        "float32", help="Input precision of the PG gradient steps' matmuls: float32 or "
-                        "bfloat16 (faster on CPUs with AVX512-BF16; scoring stays float32)."),
+        "float32", help="Input precision of the PG gradient steps' matmuls: float32, "
+                        "bfloat16 (faster on CPUs with AVX512-BF16; scoring stays float32) or "
+                        "auto (as in qd pretrain, whose default it is)."),
     seed: int = typer.Option(0, help="PRNG seed: same seed and options, same repertoire."),
     checkpoint_every: int = typer.Option(100, help="Iterations between resumable checkpoints."),
     chunk_iterations: int = typer.Option(10, help="Iterations per compiled call (progress)."),

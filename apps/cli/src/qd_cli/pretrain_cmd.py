@@ -22,8 +22,10 @@ def pretrain(
     buffer_size: int = typer.Option(5000, help="Replay capacity in 128-step segments."),
     target_update: str = typer.Option("soft", help="'soft' (tau 0.1 per update) or 'hard'."),
     matmul_dtype: str = typer.Option(
-        "float32", help="Input precision of the gradient steps' matmuls: float32 or bfloat16 "
-                        "(faster on CPUs with AVX512-BF16; acting and tests stay float32)."),
+        "auto", help="Input precision of the gradient steps' matmuls: float32, bfloat16 "
+                     "(1.3x faster at hidden 256 on CPUs with AVX512-BF16/AMX; acting and "
+                     "tests stay float32), or auto: bfloat16 on such a CPU from hidden 128 "
+                     "up, else float32."),
     seed: int = typer.Option(0, help="PRNG seed: same seed and options, same policy."),
     test_every: float = typer.Option(0.05, help="Share of training between tests."),
     test_envs: int = typer.Option(512, help="Envs per test (one episode each)."),
@@ -64,6 +66,7 @@ def pretrain(
                 train_matmul_dtype=matmul_dtype,
             )
         cfg.validate()
+        cfg = cfg.resolved()
     except UnknownScenarioError as e:
         raise CliError(str(e)) from None
     except CheckpointError as e:
@@ -75,7 +78,7 @@ def pretrain(
     console.print(
         f"{'resuming' if resume else 'pretraining'} on [bold]{cfg.scenario}[/]: "
         f"{cfg.num_updates * cfg.steps_per_update:,} env steps, {cfg.num_envs} envs, hidden "
-        f"{cfg.network.hidden_size}; writing to {out}"
+        f"{cfg.network.hidden_size}, {cfg.train_matmul_dtype} gradient matmuls; writing to {out}"
     )
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),

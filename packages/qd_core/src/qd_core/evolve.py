@@ -22,6 +22,7 @@ from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.precision import resolve_matmul_dtype
 from qmix_rl.rollout import Record, greedy_rollout
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), SPEC "QD part"
@@ -89,6 +90,11 @@ class EvolveConfig:
                 f"{per_iteration:,})"
             )
         self.network.validate()
+
+    def resolved(self) -> "EvolveConfig":
+        """This config with "auto" settings replaced by what they mean on this machine."""
+        dtype = resolve_matmul_dtype(self.emitter.train_matmul_dtype, self.network.hidden_size)
+        return replace(self, emitter=replace(self.emitter, train_matmul_dtype=dtype))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -96,6 +96,7 @@ def run_evolution(
     summary dict. Raises KeyboardInterrupt through, with the last checkpoint intact."""
     out = Path(out)
     start = time.perf_counter()
+    cfg = cfg.resolved()  # config.json records what "auto" meant here
     ev = make_evolution(cfg)
     spec = ev.team_env.spec
     cfg.validate(spec.max_steps)

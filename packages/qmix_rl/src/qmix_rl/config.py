@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 
-MATMUL_DTYPES = ("float32", "bfloat16")
+# "auto": bfloat16 where this machine multiplies it natively and the network is large enough
+# for it to pay, float32 elsewhere (precision.resolve_matmul_dtype).
+MATMUL_DTYPES = ("auto", "float32", "bfloat16")
 
 
 def check_matmul_dtype(name: str) -> None:
@@ -62,9 +64,11 @@ class PretrainConfig:
     test_every: float = 0.05  # share of training between tests
     test_envs: int = 512
     seed: int = 0
-    # Input precision of the gradient steps' matmuls: "bfloat16" runs them about 1.3x faster
-    # on CPUs with AVX512-BF16 (float32 accumulation; acting and tests stay float32).
-    train_matmul_dtype: str = "float32"
+    # Input precision of the gradient steps' matmuls: "bfloat16" runs the thesis-size loop
+    # about 1.3x faster on CPUs with AVX512-BF16 and learns as well per env step (float32
+    # accumulation; acting and tests stay float32). "auto" resolves per machine, see
+    # `resolved`; a run's config.json records what it resolved to.
+    train_matmul_dtype: str = "auto"
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: QmixLossConfig = field(default_factory=QmixLossConfig)
 
@@ -109,6 +113,13 @@ class PretrainConfig:
                 f"(num_envs x rollout_steps = {self.steps_per_update})"
             )
         self.network.validate()
+
+    def resolved(self) -> "PretrainConfig":
+        """This config with "auto" settings replaced by what they mean on this machine."""
+        from qmix_rl.precision import resolve_matmul_dtype
+
+        return replace(self, train_matmul_dtype=resolve_matmul_dtype(
+            self.train_matmul_dtype, self.network.hidden_size))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -13,7 +13,7 @@ import numpy as np
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
 from qmix_rl.gru import gru_layer
-from qmix_rl.precision import dense_dot_general
+from qmix_rl.precision import dense_dot_general, resolve_matmul_dtype
 
 
 class GateInputs(nn.Module):
@@ -114,6 +114,8 @@ class TeamNetworks:
         self.agent = AgentQNetwork(hidden_size=net.hidden_size, num_actions=spec.num_actions)
         # Gradient steps may multiply in bfloat16; acting, scoring and evaluation never do,
         # so a genotype's fitness does not depend on how fast it was trained.
+        if isinstance(train_matmul_dtype, str):  # "auto" resolves per machine
+            train_matmul_dtype = resolve_matmul_dtype(train_matmul_dtype, net.hidden_size)
         self.train_matmul_dtype = jnp.dtype(train_matmul_dtype)
         self.train_agent = self.agent.clone(matmul_dtype=self.train_matmul_dtype)
         self.mixer = Mixer(

@@ -9,9 +9,45 @@ operands of all three products to `dtype`; results, parameters and gradients sta
 from __future__ import annotations
 
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+
+# "auto" picks bfloat16 only at or above this GRU hidden size: at the thesis size (256) the
+# bfloat16 pretraining loop runs 1.3x the float32 one, at 64 it gains nothing (the matmuls
+# are too small a share of an update); bench/matmul_dtype_ab.py, figures in the README.
+AUTO_BFLOAT16_MIN_HIDDEN = 128
+# CPU features (Linux /proc/cpuinfo flags) that multiply bfloat16 natively. Without them
+# the rounded products are emulated and can be slower than float32.
+BFLOAT16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_flags() -> set[str]:
+    """This CPU's feature flags, empty where /proc/cpuinfo is not there (not Linux)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()
+
+
+def resolve_matmul_dtype(name: str, hidden_size: int, *, backend: str | None = None,
+                         flags: set[str] | None = None) -> str:
+    """The training matmul dtype that `name` means on this machine: "float32" and "bfloat16"
+    stay as they are; "auto" is "bfloat16" where that is measured to pay (JAX on a CPU with
+    native bfloat16 products, hidden size at least AUTO_BFLOAT16_MIN_HIDDEN) and "float32"
+    elsewhere, GPUs included (untested there in bfloat16, and XLA's float32 products on
+    recent GPUs already use their reduced-precision units)."""
+    if name != "auto":
+        return name
+    backend = jax.default_backend() if backend is None else backend
+    flags = cpu_flags() if flags is None else flags
+    native = backend == "cpu" and any(f in flags for f in BFLOAT16_CPU_FLAGS)
+    return "bfloat16" if native and hidden_size >= AUTO_BFLOAT16_MIN_HIDDEN else "float32"
 
 
 def product(a: jax.Array, b: jax.Array, dtype=jnp.float32) -> jax.Array:

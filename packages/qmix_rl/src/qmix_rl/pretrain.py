@@ -123,6 +123,7 @@ def run_pretraining(
     `read_run_config`). Returns a summary dict. Raises KeyboardInterrupt through, with the
     last policy and train state intact; CheckpointError for a state that cannot resume."""
     cfg.validate()
+    cfg = cfg.resolved()  # config.json and the checkpoint record what "auto" meant here
     out = Path(out)
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
