@@ -14,9 +14,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-# "auto" picks bfloat16 only at or above this GRU hidden size: at the thesis size (256) the
-# bfloat16 pretraining loop runs 1.3x the float32 one, at 64 it gains nothing (the matmuls
-# are too small a share of an update); bench/matmul_dtype_ab.py, figures in the README.
+# "auto" picks bfloat16 only at or above this GRU hidden size. The bfloat16 pretraining loop
+# against the float32 one (bench/matmul_dtype_ab.py, 2-core AVX512-BF16 CPU): 1.32x at the
+# thesis size (256), 1.28x at 128, about 1.0x at 64, where the matmuls are too small a share
+# of an update to pay for the rounding.
 AUTO_BFLOAT16_MIN_HIDDEN = 128
 # CPU features (Linux /proc/cpuinfo flags) that multiply bfloat16 natively. Without them
 # the rounded products are emulated and can be slower than float32.
