@@ -121,6 +121,11 @@ def main() -> None:
         raise SystemExit(f"--out {a.out} exists; choose another path or remove it")
     if a.compare is not None and not a.compare.is_file():
         raise SystemExit(f"--compare {a.compare}: no such file")
+    updates = int(a.total_steps) // (a.num_envs * a.rollout_steps)
+    if int(updates * a.test_every) < 1:
+        raise SystemExit(f"--total-steps {a.total_steps:g} is {updates} updates: too few for a "
+                         f"test every {a.test_every:g} of them (JaxMARL tests every "
+                         f"int(updates x share) updates)")
     rows = run_reference(a)
     write_csv(rows, a.out)
     print(f"wrote {len(rows)} tests to {a.out}")
