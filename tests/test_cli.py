@@ -48,6 +48,28 @@ def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
     assert runner.invoke(app, [*args, "--overwrite"]).exit_code == 0
 
 
+@pytest.mark.parametrize(
+    "written, advice",
+    [
+        ((), "no policy yet; start again with the same options and --overwrite"),
+        (("policy.safetensors",), "no training state was saved yet"),
+        (("policy.safetensors", "train_state.safetensors"), "qd pretrain --resume"),
+    ],
+)
+def test_ctrl_c_says_what_was_kept_and_how_to_go_on(written, advice, tmp_path, monkeypatch):
+    import qmix_rl.pretrain
+
+    def interrupted(cfg, out, *args, **kwargs):  # Ctrl-C after these files were written
+        for name in written:
+            (out / name).write_bytes(b"x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(qmix_rl.pretrain, "run_pretraining", interrupted)
+    result = runner.invoke(app, ["pretrain", *TINY, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 130
+    assert advice in " ".join(result.output.split())  # rich wraps long lines
+    assert "Traceback" not in result.output
+
 def test_help_shows_an_example():
     result = runner.invoke(app, ["pretrain", "--help"])
     assert result.exit_code == 0 and "Example: qd pretrain" in result.output
@@ -73,6 +95,26 @@ def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_pat
     assert message in result.output
     assert "Traceback" not in result.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "checkpointed, advice",
+    [(False, "nothing to continue from; start again with the same options and --overwrite"),
+     (True, "qd evolve --resume")],
+)
+def test_ctrl_c_during_evolve_says_how_to_go_on(checkpointed, advice, tmp_path, monkeypatch):
+    import qd_core.run
+
+    def interrupted(cfg, out, *args, **kwargs):
+        if checkpointed:
+            (out / "run_state.safetensors").write_bytes(b"x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(qd_core.run, "run_evolution", interrupted)
+    result = runner.invoke(app, ["evolve", "--total-steps", "1e4", "--out", str(tmp_path / "o")])
+    assert result.exit_code == 130
+    assert advice in " ".join(result.output.split())
+    assert "Traceback" not in result.output
 
 
 def test_evolve_refuses_an_unwritable_out_and_a_bad_resume(tmp_path):

@@ -173,8 +173,13 @@ def evolve(
             raise CliError(str(e)) from None
         except KeyboardInterrupt:
             bar.stop()
-            console.print(f"[yellow]interrupted[/]: the last checkpoint is in {out}; continue "
-                          f"with `qd evolve --resume {out}`")
+            if (out / RUN_STATE_FILE).is_file():
+                advice = (f"the last checkpoint is in {out}; continue with "
+                          f"`qd evolve --resume {out}`")
+            else:  # stopped while compiling, before the first checkpoint
+                advice = ("stopped before the first checkpoint, so there is nothing to continue "
+                          "from; start again with the same options and --overwrite")
+            console.print(f"[yellow]interrupted[/]: {advice}")
             raise typer.Exit(code=130) from None
     final = summary["final"]
     console.print(

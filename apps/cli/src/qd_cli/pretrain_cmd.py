@@ -45,7 +45,7 @@ def pretrain(
     from qmix_rl.config import NetworkConfig, PretrainConfig
     from qmix_rl.env import UnknownScenarioError
     from qmix_rl.pretrain import (
-        POLICY_FILE, TrainingDiverged, check_resumable, read_run_config, run_pretraining,
+        TrainingDiverged, check_resumable, read_run_config, run_pretraining,
     )
 
     try:
@@ -109,8 +109,7 @@ def pretrain(
             raise CliError(str(e)) from None
         except KeyboardInterrupt:
             bar.stop()
-            console.print(f"[yellow]interrupted[/]: the last good policy is {out / POLICY_FILE}; "
-                          f"continue from the last saved test with `qd pretrain --resume {out}`")
+            console.print(f"[yellow]interrupted[/]: {interrupted_advice(out)}")
             raise typer.Exit(code=130) from None
     final = summary["final"]
     console.print(
@@ -118,3 +117,18 @@ def pretrain(
         f"win rate {100 * final['test_win_rate']:.1f}% (mean of last 3 tests "
         f"{100 * summary['mean_last3_win_rate']:.1f}%). Policy: {summary['policy']}"
     )
+
+
+def interrupted_advice(out: Path) -> str:
+    """What an interrupted run left in `out` and how to go on: a run stopped while it was
+    still compiling, before its first test, has no policy and no train state yet."""
+    from qmix_rl.pretrain import POLICY_FILE, TRAIN_STATE_FILE
+
+    if not (out / POLICY_FILE).is_file():
+        return ("stopped before the first test, so there is no policy yet; start again with "
+                "the same options and --overwrite (or another --out)")
+    if not (out / TRAIN_STATE_FILE).is_file():
+        return (f"the last good policy is {out / POLICY_FILE}; no training state was saved yet, "
+                f"so a longer run starts again with --overwrite")
+    return (f"the last good policy is {out / POLICY_FILE}; continue from the last saved test "
+            f"with `qd pretrain --resume {out}`")
