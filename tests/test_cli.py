@@ -51,7 +51,7 @@ def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
 @pytest.mark.parametrize(
     "written, advice",
     [
-        ((), "no policy yet; start again with the same options and --overwrite"),
+        ((), "stopped before the first test: nothing to keep"),
         (("policy.safetensors",), "no training state was saved yet"),
         (("policy.safetensors", "train_state.safetensors"), "qd pretrain --resume"),
     ],
@@ -65,10 +65,13 @@ def test_ctrl_c_says_what_was_kept_and_how_to_go_on(written, advice, tmp_path, m
         raise KeyboardInterrupt
 
     monkeypatch.setattr(qmix_rl.pretrain, "run_pretraining", interrupted)
-    result = runner.invoke(app, ["pretrain", *TINY, "--out", str(tmp_path / "o")])
+    out = tmp_path / "o"
+    result = runner.invoke(app, ["pretrain", *TINY, "--out", str(out)])
     assert result.exit_code == 130
     assert advice in " ".join(result.output.split())  # rich wraps long lines
     assert "Traceback" not in result.output
+    # Nothing trained, nothing kept: the same command can simply run again.
+    assert out.exists() == bool(written)
 
 def test_help_shows_an_example():
     result = runner.invoke(app, ["pretrain", "--help"])
@@ -99,7 +102,7 @@ def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_pat
 
 @pytest.mark.parametrize(
     "checkpointed, advice",
-    [(False, "nothing to continue from; start again with the same options and --overwrite"),
+    [(False, "stopped before the first checkpoint: nothing to keep"),
      (True, "qd evolve --resume")],
 )
 def test_ctrl_c_during_evolve_says_how_to_go_on(checkpointed, advice, tmp_path, monkeypatch):
@@ -111,10 +114,24 @@ def test_ctrl_c_during_evolve_says_how_to_go_on(checkpointed, advice, tmp_path, 
         raise KeyboardInterrupt
 
     monkeypatch.setattr(qd_core.run, "run_evolution", interrupted)
-    result = runner.invoke(app, ["evolve", "--total-steps", "1e4", "--out", str(tmp_path / "o")])
+    out = tmp_path / "o"
+    result = runner.invoke(app, ["evolve", "--total-steps", "1e4", "--out", str(out)])
     assert result.exit_code == 130
     assert advice in " ".join(result.output.split())
     assert "Traceback" not in result.output
+    assert out.exists() == checkpointed
+
+
+def test_ctrl_c_in_any_command_exits_130_without_a_traceback(tmp_path, monkeypatch):
+    import qd_cli.reevaluate_cmd
+
+    def interrupted(run_dir):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(qd_cli.reevaluate_cmd, "load_run_repertoire", interrupted)
+    result = runner.invoke(app, ["reevaluate", str(tmp_path)])
+    assert result.exit_code == 130  # click alone would say "Aborted!" and exit 1
+    assert "interrupted" in result.output and "Traceback" not in result.output
 
 
 def test_evolve_refuses_an_unwritable_out_and_a_bad_resume(tmp_path):

@@ -65,3 +65,16 @@ def prepare_out_dir(out: Path, overwrite: bool) -> Path:
     if not os.access(out, os.W_OK):
         raise CliError(f"output directory {out} is not writable")
     return out
+
+
+def discard_unstarted_run(out: Path, written: tuple[str, ...] = ("config.json",)) -> bool:
+    """After Ctrl-C before a run's first checkpoint: remove the files it had written (only
+    those), and the directory if that empties it, so that the same command simply runs
+    again. Returns whether the directory is gone."""
+    for name in written:
+        (out / name).unlink(missing_ok=True)
+    try:
+        out.rmdir()  # fails, and keeps it, if anything else is inside
+    except OSError:
+        return False
+    return True

@@ -11,7 +11,8 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
-    CliError, console, flags_given, on_command_line, parse_count, prepare_out_dir,
+    CliError, console, discard_unstarted_run, flags_given, on_command_line, parse_count,
+    prepare_out_dir,
 )
 
 # Options that define the search; on --resume they come from the run directory.
@@ -71,7 +72,7 @@ def evolve(
     from qd_core.emitters import EmitterConfig
     from qd_core.evolve import EvolveConfig
     from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
-    from qd_core.run import load_seed_policies, read_run_config, run_evolution
+    from qd_core.run import CONFIG_FILE, load_seed_policies, read_run_config, run_evolution
     from qmix_rl.checkpoint import CheckpointError
     from qmix_rl.config import NetworkConfig
     from qmix_rl.env import UnknownScenarioError
@@ -176,9 +177,12 @@ def evolve(
             if (out / RUN_STATE_FILE).is_file():
                 advice = (f"the last checkpoint is in {out}; continue with "
                           f"`qd evolve --resume {out}`")
-            else:  # stopped while compiling, before the first checkpoint
-                advice = ("stopped before the first checkpoint, so there is nothing to continue "
-                          "from; start again with the same options and --overwrite")
+            elif discard_unstarted_run(out, (CONFIG_FILE,)):  # stopped while compiling
+                advice = (f"stopped before the first checkpoint: nothing to keep, {out} "
+                          f"removed; run the same command again")
+            else:
+                advice = (f"stopped before the first checkpoint: {out} holds nothing to "
+                          f"continue from; start again with --overwrite")
             console.print(f"[yellow]interrupted[/]: {advice}")
             raise typer.Exit(code=130) from None
     final = summary["final"]

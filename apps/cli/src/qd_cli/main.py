@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
 
-from qd_cli.common import CliError, fail
+from qd_cli.common import CliError, console, fail
 from qd_cli.evolve_cmd import evolve, export_elite
 from qd_cli.pretrain_cmd import pretrain
 from qd_cli.reevaluate_cmd import reevaluate
@@ -37,7 +38,8 @@ app.command()(run)
 
 
 # Typer runs commands inside its own exception handling; CliError must become a clean
-# message wherever it is raised, so commands are wrapped at registration.
+# message wherever it is raised, and Ctrl-C exit code 130 (click would print "Aborted!" and
+# exit 1), so commands are wrapped at registration.
 def _clean_errors(fn):
     import functools
 
@@ -47,6 +49,10 @@ def _clean_errors(fn):
             return fn(*args, **kwargs)
         except CliError as e:
             raise fail(str(e)) from None
+        except KeyboardInterrupt:  # commands with a checkpoint to point at say so themselves
+            console.print("[yellow]interrupted[/]: every file written so far is complete "
+                          "(each is written atomically); run the command again to finish")
+            raise typer.Exit(code=130) from None
 
     return wrapper
 
@@ -54,5 +60,22 @@ def _clean_errors(fn):
 for command in app.registered_commands:
     command.callback = _clean_errors(command.callback)
 
+
+
+def main() -> None:
+    """The `qd` console script: the app, plus a hard exit after Ctrl-C."""
+    try:
+        app()
+    except SystemExit as e:
+        if e.code == 130:
+            # Ctrl-C during XLA compilation leaves compiler threads running; letting Python
+            # finalize under them ends in a C++ abort ("pure virtual method called", exit 134)
+            # after our message. Everything worth keeping is already on disk (atomic writes).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise
+
+
 if __name__ == "__main__":
-    sys.exit(app())
+    main()

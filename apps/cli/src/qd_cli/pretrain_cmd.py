@@ -8,7 +8,9 @@ from typing import Optional
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from qd_cli.common import CliError, console, flags_given, parse_count, prepare_out_dir
+from qd_cli.common import (
+    CliError, console, discard_unstarted_run, flags_given, parse_count, prepare_out_dir,
+)
 
 
 def pretrain(
@@ -120,15 +122,19 @@ def pretrain(
 
 
 def interrupted_advice(out: Path) -> str:
-    """What an interrupted run left in `out` and how to go on: a run stopped while it was
-    still compiling, before its first test, has no policy and no train state yet."""
-    from qmix_rl.pretrain import POLICY_FILE, TRAIN_STATE_FILE
+    """What an interrupted run kept in `out` and how to go on. A run stopped while it was
+    still compiling, before its first test, has nothing worth keeping: it is removed."""
+    from qmix_rl.pretrain import CONFIG_FILE, POLICY_FILE, TRAIN_STATE_FILE
 
     if not (out / POLICY_FILE).is_file():
-        return ("stopped before the first test, so there is no policy yet; start again with "
-                "the same options and --overwrite (or another --out)")
+        if discard_unstarted_run(out, (CONFIG_FILE,)):
+            return (f"stopped before the first test: nothing to keep, {out} removed; run the "
+                    f"same command again")
+        return (f"stopped before the first test: {out} holds no policy; start again with "
+                f"--overwrite")
     if not (out / TRAIN_STATE_FILE).is_file():
-        return (f"the last good policy is {out / POLICY_FILE}; no training state was saved yet, "
-                f"so a longer run starts again with --overwrite")
+        return (f"the last good policy is {out / POLICY_FILE}; no training state was saved yet "
+                f"(the first is at the first test after training), so to train further, start "
+                f"again with --overwrite")
     return (f"the last good policy is {out / POLICY_FILE}; continue from the last saved test "
             f"with `qd pretrain --resume {out}`")
