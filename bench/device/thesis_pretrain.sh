@@ -5,10 +5,11 @@
 # last good policy and the learning curve so far come back under $OUT.
 #
 # Here, first: bash bench/device/wheels.sh   (fills the git-ignored .whl/)
-# Then the device tool's run, with carry [".whl"] and timeout_s about BUDGET_S + 120:
+# Then the device tool's run, with carry [".whl"] and timeout_s 600 (install ~0.5 min, bench
+# ~1.5 min, BUDGET_S, copying; a 10-minute call leaves room for the defaults):
 #     bash bench/device/thesis_pretrain.sh
-# Knobs (environment): TOTAL_STEPS (1e7), BUDGET_S (420), SEED (0), EXTRA (more qd pretrain
-# options) and BENCH_ARGS (the throughput bench's, "--updates 10"). A dry run on a CPU:
+# Knobs (environment): TOTAL_STEPS (1e7), BUDGET_S (360), SEED (0), EXTRA (more qd pretrain
+# options) and BENCH_ARGS (the throughput bench's, "--updates 5"). A dry run on a CPU:
 #     OUT=/tmp/o BUDGET_S=120 TOTAL_STEPS=2e4 EXTRA="--hidden-size 32 --test-envs 32" \
 #         BENCH_ARGS="--hidden-size 32 --updates 2" PYTHON=.venv/bin/python bash bench/device/thesis_pretrain.sh
 #
@@ -19,10 +20,10 @@ set -uo pipefail
 cd "$(dirname "$0")/../.."
 : "${OUT:?OUT must name the folder whose files come back}"
 TOTAL_STEPS=${TOTAL_STEPS:-1e7}
-BUDGET_S=${BUDGET_S:-420}
+BUDGET_S=${BUDGET_S:-360}
 SEED=${SEED:-0}
 EXTRA=${EXTRA:-}
-BENCH_ARGS=${BENCH_ARGS:---updates 10}
+BENCH_ARGS=${BENCH_ARGS:---updates 5}
 PY=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1
 
@@ -44,7 +45,7 @@ rm -rf "$run"
 start=$(date +%s)
 # SIGINT is what Ctrl-C sends: qd pretrain then keeps the last good policy and its curve.
 # shellcheck disable=SC2086
-timeout -s INT -k 60 "$BUDGET_S" "$PY" -m qd_cli.main pretrain --total-steps "$TOTAL_STEPS" \
+timeout -s INT -k 30 "$BUDGET_S" "$PY" -m qd_cli.main pretrain --total-steps "$TOTAL_STEPS" \
     --seed "$SEED" --out "$run" $EXTRA 2>&1 | tee "$OUT/pretrain.log"
 status=${PIPESTATUS[0]}
 echo "qd pretrain exit status $status after $(( $(date +%s) - start )) s" | tee -a "$OUT/pretrain.log"
