@@ -67,7 +67,7 @@ def prepare_out_dir(out: Path, overwrite: bool) -> Path:
     return out
 
 
-def discard_unstarted_run(out: Path, written: tuple[str, ...] = ("config.json",)) -> bool:
+def discard_unstarted_run(out: Path, written: tuple[str, ...]) -> bool:
     """After Ctrl-C before a run's first checkpoint: remove the files it had written (only
     those), and the directory if that empties it, so that the same command simply runs
     again. Returns whether the directory is gone."""

@@ -61,7 +61,6 @@ for command in app.registered_commands:
     command.callback = _clean_errors(command.callback)
 
 
-
 def main() -> None:
     """The `qd` console script: the app, plus a hard exit after Ctrl-C."""
     try:
