@@ -78,7 +78,7 @@ def test_same_seed_same_config_same_checkpoint(tiny_run, tmp_path):
             for d in (tiny_run, tmp_path))
     assert all(a[k].tobytes() == b[k].tobytes() for k in a)
     curves = [(d / "learning_curve.csv").read_text().splitlines() for d in (tiny_run, tmp_path)]
-    strip = lambda lines: [",".join(l.split(",")[:4]) for l in lines]  # drop wall_time
+    strip = lambda rows: [",".join(row.split(",")[:4]) for row in rows]  # drop wall_time
     assert strip(curves[0]) == strip(curves[1])
 
 

@@ -46,6 +46,19 @@ def test_reevaluate_writes_the_table_and_refuses_to_overwrite(run_dir):
     assert pd.read_csv(run_dir / "reevaluation.csv")["cell"].tolist() == [32, 5]
 
 
+def test_reevaluate_all_covers_every_filled_cell_and_summarises(run_dir):
+    result = invoke("reevaluate", run_dir, *REEVAL, "--all-cells")
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False)
+    assert sorted(table["cell"]) == [5, 32, 77]  # every filled cell, whatever its fitness
+    assert (run_dir / "winrate_heatmap.png").read_bytes()[:4] == b"\x89PNG"
+    strong = int((table["win_rate"] >= 0.8).sum())
+    assert f"{strong} strong cells (win rate >= 80%) of 3 re-evaluated" in " ".join(
+        result.output.split())
+    both = invoke("reevaluate", run_dir, *REEVAL, "--all-cells", "--top", "2", "--overwrite")
+    assert both.exit_code == 2 and "drop --top / --cells" in both.output
+
+
 @pytest.mark.parametrize("args, message", [
     (["--threshold", "2.9"], "no elite has fitness above 2.9"),
     (["--cells", "40"], "cell 40 is empty"),

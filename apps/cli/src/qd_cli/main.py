@@ -13,6 +13,7 @@ from qd_cli.pretrain_cmd import pretrain
 from qd_cli.reevaluate_cmd import reevaluate
 from qd_cli.render_cmd import render, report
 from qd_cli.run_cmd import run
+from qd_cli.seeds_cmd import seeds
 
 app = typer.Typer(
     help="Find many different and strong SMAX team policies (QMIX + MAP-Elites).",
@@ -24,11 +25,12 @@ app = typer.Typer(
 
 @app.callback()
 def _root() -> None:
-    """Pipeline: qd pretrain -> qd evolve -> qd reevaluate -> qd render -> qd report,
-    or all of it: qd run --preset demo."""
+    """Pipeline: qd pretrain / qd seeds -> qd evolve -> qd reevaluate -> qd render ->
+    qd report, or all of it: qd run --preset demo."""
 
 
 app.command()(pretrain)
+app.command()(seeds)
 app.command()(evolve)
 app.command("export-elite")(export_elite)
 app.command()(reevaluate)

@@ -38,12 +38,16 @@ def load_run_repertoire(run_dir: Path):
         raise CliError(str(e)) from None
 
 
-def choose_cells(rep, threshold: float, top: Optional[int], cells: Optional[str]) -> list[int]:
+def choose_cells(rep, threshold: float, top: Optional[int], cells: Optional[str],
+                 all_cells: bool = False) -> list[int]:
     from qd_core.repertoire import RepertoireError
     from playstyle_eval.reevaluate import select_elites
 
+    if all_cells and (top is not None or cells is not None):
+        raise CliError("--all-cells re-evaluates every filled cell; drop --top / --cells")
     try:
-        return select_elites(rep, threshold=threshold, top=top, cells=parse_cells(cells))
+        return select_elites(rep, threshold=threshold, top=top, cells=parse_cells(cells),
+                             all_cells=all_cells)
     except (RepertoireError, ValueError) as e:
         raise CliError(str(e)) from None
 
@@ -53,6 +57,8 @@ def reevaluate(
     threshold: float = typer.Option(2.0, help="Re-evaluate every elite with fitness above this."),
     top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
     cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
+    all_cells: bool = typer.Option(
+        False, help="Instead: every filled cell (the whole repertoire)."),
     num_envs: int = typer.Option(512, help="Fresh envs per elite, one episode each."),
     seed: int = typer.Option(0, help="PRNG seed of the envs (the same for every elite)."),
     tags_config: Optional[Path] = typer.Option(
@@ -60,16 +66,21 @@ def reevaluate(
     elite_batch: int = typer.Option(8, help="Elites vmapped together (memory vs speed)."),
     overwrite: bool = typer.Option(False, help="Replace an existing reevaluation.csv."),
 ) -> None:
-    """Re-evaluate elites over fresh envs; writes RUN_DIR/reevaluation.csv and prints a table
-    with win rates (95 % Wilson interval) and playstyle tags.
+    """Re-evaluate elites over fresh envs; writes RUN_DIR/reevaluation.csv and
+    RUN_DIR/winrate_heatmap.png, and prints a table with win rates (95 % Wilson interval) and
+    playstyle tags, then a one-line summary of the strong cells (win rate >= 80 %).
 
-    Example: qd reevaluate runs/evo --threshold 2.0 --num-envs 512
+    Example: qd reevaluate runs/evo --all-cells --num-envs 512
     """
     from playstyle_eval.reevaluate import (
         REEVALUATION_FILE, ReevaluationConfig, reevaluate as run_reevaluation,
         write_reevaluation,
     )
+    from playstyle_eval.summary import (
+        WIN_RATE_HEATMAP_FILE, summarize_repertoire, win_rate_heatmap_png,
+    )
     from playstyle_eval.tags import TagConfigError, load_tag_thresholds
+    from qmix_rl.checkpoint import atomic_write_bytes
 
     try:
         cfg = ReevaluationConfig(num_envs=num_envs, seed=seed, elite_batch=elite_batch).validate()
@@ -80,15 +91,20 @@ def reevaluate(
     out = Path(run_dir) / REEVALUATION_FILE
     if out.exists() and not overwrite:
         raise CliError(f"{out} already exists; pass --overwrite to replace it")
-    chosen = choose_cells(rep, threshold, top, cells)
+    chosen = choose_cells(rep, threshold, top, cells, all_cells)
     with console.status(f"re-evaluating {len(chosen)} elite(s) x {num_envs} envs "
                         f"(one compiled call)..."):
         start = time.perf_counter()
         table = run_reevaluation(rep, chosen, cfg, thresholds)
         seconds = time.perf_counter() - start
     write_reevaluation(table, out)
+    heatmap = Path(run_dir) / WIN_RATE_HEATMAP_FILE
+    atomic_write_bytes(heatmap, win_rate_heatmap_png(
+        table, f"Re-evaluated win rate ({num_envs} envs per elite)"))
     print_table(table)
-    console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out}")
+    console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out} "
+                  f"and {heatmap}")
+    console.print(summarize_repertoire(table, thresholds.min_episode_share).line())
 
 
 def print_table(table) -> None:

@@ -1,13 +1,13 @@
-"""`qd run`: the whole job from a preset file, pretrain -> evolve -> reevaluate -> render ->
-report, each stage being the ordinary `qd` command with the preset's options.
+"""`qd run`: the whole job from a preset file, pretrain -> seeds -> evolve -> reevaluate ->
+render -> report, each stage being the ordinary `qd` command with the preset's options.
 
-A preset is a TOML file with one table per stage ([pretrain], [evolve], [reevaluate],
+A preset is a TOML file with one table per stage ([pretrain], [seeds], [evolve], [reevaluate],
 [render]) whose keys are that command's long options (`total_steps = "5e5"` is
 `--total-steps 5e5`), plus an optional [tags] table of playstyle thresholds. A stage whose
 table is absent is skipped, except that re-evaluation, rendering and the report always run
 after an evolve. Bundled presets live in `qd_cli/presets/`; `--show-preset` prints one.
 
-Layout of --out: preset.toml (the preset used), pretrain/, evolve/ (with reevaluation.csv
+Layout of --out: preset.toml (the preset used), pretrain/, seeds/, evolve/ (with reevaluation.csv
 and gifs/), tags.toml when the preset sets tags, and report.html.
 
 `qd run --resume DIR` continues a pipeline from DIR's own preset.toml: a finished pretraining
@@ -28,10 +28,12 @@ import typer
 from qd_cli.common import CliError, console, flags_given, prepare_out_dir
 
 PRESET_DIR = Path(__file__).parent / "presets"
-STAGES = ("pretrain", "evolve", "reevaluate", "render")
+STAGES = ("pretrain", "seeds", "evolve", "reevaluate", "render")
 # Set by the pipeline itself: a preset giving them would fight over the run's layout.
 _MANAGED = {"out", "overwrite", "resume", "run_dir", "tags_config"}
-PRETRAINED_SEED = "pretrain"  # in [evolve] seed_policy: this pipeline's pretrained policy
+# In [evolve] seed_policy, these stand for this pipeline's pretrained policy and its seeds.
+PRETRAINED_SEED = "pretrain"
+SHAPED_SEEDS = "seeds"
 
 
 def bundled_presets() -> list[str]:
@@ -110,6 +112,12 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
         if (d / POLICY_FILE).is_file() and (d / "learning_curve.png").is_file():
             return None, "complete, kept"
         return [*args, "--overwrite"], "starts over (it stopped before its first test)"
+    if stage == "seeds":
+        from qmix_rl.shaping import SEEDS_FILE
+
+        if (out / "seeds" / SEEDS_FILE).is_file():
+            return None, "complete, kept"
+        return [*args, "--overwrite"], "starts over (seeds are written when all are trained)"
     if stage == "evolve":
         d = out / "evolve"
         if (d / RUN_STATE_FILE).is_file():
@@ -133,7 +141,8 @@ def run(
                    "preset.toml: finished stages are kept, pretrain and evolve resume from "
                    "their last checkpoint."),
 ) -> None:
-    """Run the whole job: pretrain -> evolve (seeded) -> reevaluate -> render -> report.
+    """Run the whole job: pretrain -> seeds -> evolve (seeded) -> reevaluate -> render ->
+    report; a stage whose table the preset lacks is skipped (evolve and later always run).
 
     Example: qd run --preset demo --out runs/demo
     """
@@ -159,18 +168,31 @@ def run(
         out = Path(out) if out is not None else Path("runs") / preset_path.stem
     text = preset_path.read_text()
     plan: list[tuple[str, list[str]]] = []
-    pretrain_dir, evolve_dir = out / "pretrain", out / "evolve"
+    pretrain_dir, seeds_dir, evolve_dir = out / "pretrain", out / "seeds", out / "evolve"
     if "pretrain" in data:
         plan.append(("pretrain", stage_args(group, "pretrain", data["pretrain"], preset_path)
                      + ["--out", str(pretrain_dir)]))
+    if "seeds" in data:
+        seeds_options = dict(data["seeds"])
+        if seeds_options.get("init_policy") == PRETRAINED_SEED:
+            if "pretrain" not in data:
+                raise CliError(f"preset {preset_path}: [seeds] starts from {PRETRAINED_SEED!r} "
+                               f"but the preset has no [pretrain] table")
+            seeds_options["init_policy"] = str(pretrain_dir / "policy.safetensors")
+        plan.append(("seeds", stage_args(group, "seeds", seeds_options, preset_path)
+                     + ["--out", str(seeds_dir)]))
     evolve = dict(data["evolve"])
     seeds = evolve.get("seed_policy", [])
     seeds = [seeds] if isinstance(seeds, str) else list(seeds)
     if PRETRAINED_SEED in seeds and "pretrain" not in data:
         raise CliError(f"preset {preset_path}: [evolve] seeds from {PRETRAINED_SEED!r} but the "
                        f"preset has no [pretrain] table")
-    evolve["seed_policy"] = [str(pretrain_dir / "policy.safetensors") if s == PRETRAINED_SEED
-                             else s for s in seeds]
+    if SHAPED_SEEDS in seeds and "seeds" not in data:
+        raise CliError(f"preset {preset_path}: [evolve] seeds from {SHAPED_SEEDS!r} but the "
+                       f"preset has no [seeds] table")
+    stand_for = {PRETRAINED_SEED: str(pretrain_dir / "policy.safetensors"),
+                 SHAPED_SEEDS: str(seeds_dir)}
+    evolve["seed_policy"] = [stand_for.get(s, s) for s in seeds]
     plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
                  + ["--out", str(evolve_dir)]))
     tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []

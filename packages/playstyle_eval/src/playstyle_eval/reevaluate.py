@@ -40,12 +40,15 @@ class NoEliteError(RepertoireError):
 
 
 def select_elites(rep: Repertoire, threshold: Optional[float] = 2.0,
-                  top: Optional[int] = None, cells: Optional[Sequence[int]] = None) -> list[int]:
-    """Cells to re-evaluate, best first: explicit `cells`, else the `top` K, else every
-    elite with fitness above `threshold`."""
+                  top: Optional[int] = None, cells: Optional[Sequence[int]] = None,
+                  all_cells: bool = False) -> list[int]:
+    """Cells to re-evaluate, best first: every filled cell with `all_cells`, else explicit
+    `cells`, else the `top` K, else every elite with fitness above `threshold`."""
     ranked = [int(c) for c in rep.cells()]
     if not ranked:
         raise NoEliteError(f"the repertoire {rep.path} has no elites at all")
+    if all_cells:
+        return ranked
     if cells is not None:
         for c in cells:
             rep.elite(c)  # clear error for an empty or out-of-grid cell

@@ -2,8 +2,8 @@
 can be mailed or archived as a single file. It is what a designer opens first.
 
 Sections: the run's config and final metrics, the fitness heat map, the metric curves, the
-learning curve of each seed policy that has one, the re-evaluation table with tags, and the
-GIFs. A missing part says which command makes it instead of failing the page.
+learning curve of each seed policy that has one, the strong cells (summary line and
+re-evaluated win-rate heat map), the re-evaluation table with tags, and the GIFs. A missing part says which command makes it instead of failing the page.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Optional
 
 from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation, win_rate_text
-from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
+from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
+from playstyle_eval.tags import TAG_LABELS, TAG_NAMES, TagThresholds
 from qmix_rl.checkpoint import BUILTIN_PREFIX, atomic_write_text, resolve_policy_path
 
 REPORT_FILE = "report.html"
@@ -113,6 +114,24 @@ def _reevaluation_table(run_dir: Path) -> str:
     return "".join(out)
 
 
+def _repertoire_quality(run_dir: Path) -> str:
+    """The summary line and the win-rate heat map, from the re-evaluation table."""
+    path = run_dir / REEVALUATION_FILE
+    if not path.is_file():
+        return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
+    table = read_reevaluation(path)
+    summary = summarize_repertoire(table, TagThresholds().min_episode_share)
+    png = win_rate_heatmap_png(table, "Re-evaluated win rate per cell")
+    note = (f" ({int(table['episodes'].iloc[0])} fresh envs per elite)"
+            if "episodes" in table.columns and len(table) else "")
+    return (f"<p><b>{html.escape(summary.line())}</b>{html.escape(note)}.</p>"
+            f'<img src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}" '
+            f'alt="win-rate heat map">'
+            "<p>Grey cells are empty or were not re-evaluated; "
+            f"<code>qd reevaluate {html.escape(str(run_dir))} --all-cells</code> covers every filled "
+            "cell.</p>")
+
+
 def _gifs(run_dir: Path, gif_dir: Path) -> str:
     gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
         if gif_dir.is_dir() else []
@@ -157,7 +176,9 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
     curves = seed_learning_curves(run_dir, seeds)
     parts += [f"<h3>{html.escape(ref)}</h3>{_image(p, ref)}" for ref, p in curves] or [
         "<p>No seed policy with a learning curve.</p>"]
-    parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
+    parts += ["<h2>Strong cells: the re-evaluated win rate over the grid</h2>",
+              _repertoire_quality(run_dir),
+              "<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
               "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),
               "<h2>Config</h2>", f"<pre>{html.escape(json.dumps(config, indent=2))}</pre>",
               "</body></html>"]

@@ -28,23 +28,26 @@ def _save(fig, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
-    """Fitness per cell (row = ally spread, col = movement share, cell 0 bottom-left);
-    every cell shows its index, filled cells also their fitness."""
+def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_format: str,
+                colorbar_label: str, dark_below: float):
+    """A figure of one value per cell (row = ally spread, col = movement share, cell 0
+    bottom-left); every cell shows its index, cells with a finite value also the value.
+    NaN or -inf cells are grey. Labels on cells darker than `dark_below` are white."""
     plt = _pyplot()
     rows, cols = GRID_SHAPE
-    grid = np.asarray(fitness, float).reshape(rows, cols)  # index = col + cols * row
+    grid = np.asarray(values, float).reshape(rows, cols)  # index = col + cols * row
     shown = np.ma.masked_invalid(np.where(np.isfinite(grid), grid, np.nan))
     fig, ax = plt.subplots(figsize=(7.5, 6.5))
-    cmap = plt.get_cmap("viridis").with_extremes(bad="#dddddd")  # empty cells in grey
-    image = ax.imshow(shown, origin="lower", cmap=cmap, vmin=0.0, vmax=3.0,
+    cmap = plt.get_cmap("viridis").with_extremes(bad="#dddddd")
+    image = ax.imshow(shown, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax,
                       extent=(0, 1, 0, 1), aspect="equal")
     for r in range(rows):
         for c in range(cols):
             x, y = (c + 0.5) / cols, (r + 0.5) / rows
             value = grid[r, c]
-            label = f"{c + cols * r}" + (f"\n{value:.2f}" if np.isfinite(value) else "")
-            dark = np.isfinite(value) and value < 1.8
+            label = f"{c + cols * r}" + (
+                "\n" + value_format.format(value) if np.isfinite(value) else "")
+            dark = np.isfinite(value) and value < dark_below
             ax.text(x, y, label, ha="center", va="center", fontsize=7,
                     color="white" if dark else "black")
     ax.set_xticks(np.linspace(0, 1, cols + 1))
@@ -53,9 +56,15 @@ def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
     ax.set_xlabel("movement share (movement / (movement + attack) actions)")
     ax.set_ylabel("ally spread (mean pairwise distance / 8)")
     ax.set_title(title)
-    fig.colorbar(image, ax=ax, label="fitness (max 3)")
+    fig.colorbar(image, ax=ax, label=colorbar_label)
     fig.tight_layout()
-    _save(fig, path)
+    return fig
+
+
+def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
+    """Fitness per cell; empty cells (-inf) in grey."""
+    _save(grid_figure(fitness, title, vmin=0.0, vmax=3.0, value_format="{:.2f}",
+                      colorbar_label="fitness (max 3)", dark_below=1.8), path)
 
 
 def plot_curves(path: Path, rows: list[dict], title: str) -> None:

@@ -32,7 +32,7 @@ from qd_core.repertoire import (
     save_repertoire, save_run_state,
 )
 from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint,
+    CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint, policy_files,
 )
 from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory
@@ -58,14 +58,16 @@ class EvolveProgress:
 def load_seed_policies(refs: Sequence[str], scenario: str,
                        network: Optional[NetworkConfig] = None
                        ) -> tuple[list[TeamParams], Optional[NetworkConfig]]:
-    """Load and check seed checkpoints (paths or `builtin:<scenario>`). The first one fixes
-    the network sizes unless `network` is given; every one must match them and the
-    scenario. Raises qmix_rl's CheckpointError with the reason."""
+    """Load and check seed checkpoints (paths, `builtin:<scenario>`, or directories of a
+    `qd pretrain` or `qd seeds` run: see qmix_rl's `policy_files`). The first one fixes the
+    network sizes unless `network` is given; every one must match them and the scenario.
+    Raises qmix_rl's CheckpointError with the reason."""
     params = []
     for ref in refs:
-        ckpt = load_policy_checkpoint(ref, scenario=scenario, network=network)
-        network = ckpt.network
-        params.append(ckpt.params)
+        for path in policy_files(ref):
+            ckpt = load_policy_checkpoint(path, scenario=scenario, network=network)
+            network = ckpt.network
+            params.append(ckpt.params)
     return params, network
 
 

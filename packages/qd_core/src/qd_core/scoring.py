@@ -18,9 +18,11 @@ import jax.numpy as jnp
 
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.rollout import EpisodeStats, Record, Transitions, greedy_rollout
+from qmix_rl.rollout import (
+    SPREAD_SCALE, EpisodeStats, Record, Transitions, behaviour_descriptors, greedy_rollout,
+)
 
-SPREAD_SCALE = 8.0  # a quarter of SMAX's 32-unit map
+__all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team"]
 
 
 class Scores(NamedTuple):
@@ -37,15 +39,7 @@ def fitness_from_stats(stats: EpisodeStats, num_allies: int) -> jax.Array:
 
 def descriptors_from_stats(stats: EpisodeStats) -> jax.Array:
     """(movement share, ally spread) pooled over the env axis (last axis)."""
-    moves = jnp.sum(stats.move_actions, axis=-1)
-    acted = moves + jnp.sum(stats.attack_actions, axis=-1)
-    # A team that only ever stops has no movement share to speak of; 0 places it with
-    # the teams that never move.
-    movement_share = jnp.where(acted > 0, moves / jnp.maximum(acted, 1.0), 0.0)
-    steps = jnp.sum(stats.spread_steps, axis=-1)
-    spread = jnp.sum(stats.spread_sum, axis=-1) / jnp.maximum(steps, 1.0)
-    ally_spread = jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0)
-    return jnp.stack([movement_share, ally_spread], axis=-1)
+    return behaviour_descriptors(stats)
 
 
 def score_team(

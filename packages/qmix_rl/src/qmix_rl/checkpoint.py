@@ -189,6 +189,24 @@ def resolve_policy_path(ref: str | Path) -> Path:
     return Path(ref)
 
 
+def policy_files(ref: str | Path) -> list[Path]:
+    """The checkpoints a reference names: `builtin:<name>` or a file is one; a directory is
+    its `policy.safetensors` (a `qd pretrain` run) or else its `seed_<i>.safetensors` in
+    index order (a `qd seeds` run)."""
+    path = resolve_policy_path(ref)
+    if not path.is_dir():
+        return [path]
+    if (path / "policy.safetensors").is_file():
+        return [path / "policy.safetensors"]
+    seeds = sorted(path.glob("seed_*.safetensors"),
+                   key=lambda p: (len(p.stem), p.stem))  # seed_2 before seed_10
+    if not seeds:
+        raise CheckpointError(
+            f"directory {str(path)!r} holds no policy: expected policy.safetensors (a `qd "
+            f"pretrain` run) or seed_<i>.safetensors (a `qd seeds` run)")
+    return seeds
+
+
 def load_policy_checkpoint(
     ref: str | Path,
     scenario: Optional[str] = None,

@@ -20,6 +20,7 @@ from qmix_rl.networks import TeamNetworks, TeamParams
 NUM_MOVE_ACTIONS = 4
 STOP_ACTION = 4
 FIRST_ATTACK_ACTION = 5
+SPREAD_SCALE = 8.0  # ally spread is the mean pairwise distance over a quarter of the map
 
 
 @dataclass(frozen=True)
@@ -175,11 +176,15 @@ def greedy_rollout(
     return RolloutResult(stats=stats, transitions=out.get("transitions"), units=trace)
 
 
-def summarize(stats: EpisodeStats) -> dict[str, float]:
-    """Host-side means over envs, for logs and tables."""
-    return {
-        "mean_return": float(jnp.mean(stats.episode_return)),
-        "win_rate": float(jnp.mean(stats.won)),
-        "mean_allies_alive": float(jnp.mean(stats.allies_alive)),
-        "mean_length": float(jnp.mean(stats.length)),
-    }
+def behaviour_descriptors(stats: EpisodeStats) -> jax.Array:
+    """(movement share, ally spread) pooled over the env axis (last axis): the QD
+    descriptors (thesis eq 3.3-3.5, see qd_core.scoring)."""
+    moves = jnp.sum(stats.move_actions, axis=-1)
+    acted = moves + jnp.sum(stats.attack_actions, axis=-1)
+    # A team that only ever stops has no movement share to speak of; 0 places it with
+    # the teams that never move.
+    movement_share = jnp.where(acted > 0, moves / jnp.maximum(acted, 1.0), 0.0)
+    steps = jnp.sum(stats.spread_steps, axis=-1)
+    spread = jnp.sum(stats.spread_sum, axis=-1) / jnp.maximum(steps, 1.0)
+    ally_spread = jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0)
+    return jnp.stack([movement_share, ally_spread], axis=-1)

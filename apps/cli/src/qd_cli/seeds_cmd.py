@@ -1,0 +1,123 @@
+"""`qd seeds`: strong teams spread over the grid, to start MAP-Elites from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from qd_cli.common import CliError, console, discard_unstarted_run, parse_count, prepare_out_dir
+from qmix_rl.shaping import SeedsConfig, seed_pretrain_defaults
+
+# Defaults live in the config dataclasses; the options only show them.
+_SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()
+
+
+def parse_target(text: str) -> tuple[float, float]:
+    try:
+        m, s = (float(x) for x in text.replace(" ", "").split(","))
+    except ValueError:
+        raise CliError(f"--target is 'movement share,ally spread', e.g. 0.6,0.3; got {text!r}") \
+            from None
+    return m, s
+
+
+def seeds(
+    init_policy: str = typer.Option(
+        _SEEDS.init_policy, help="The strong team every seed starts from (checkpoint path or "
+                                 "builtin:<scenario>); its network sizes are kept."),
+    target: List[str] = typer.Option(
+        [], help="A behaviour target 'movement share,ally spread' (each in [0, 1]) for one seed; "
+                 "repeatable. Default: eight targets around the grid: "
+                 + "; ".join(f"{m:g},{s:g}" for m, s in _SEEDS.targets) + "."),
+    move_weight: float = typer.Option(
+        _SEEDS.weights[0], help="Per-step shaping weight of the movement-share term: reward - "
+                                "move_weight x |movement share - target| - spread_weight x "
+                                "|ally spread - target|."),
+    spread_weight: float = typer.Option(
+        _SEEDS.weights[1], help="Per-step shaping weight of the ally-spread term."),
+    total_steps: str = typer.Option(f"{_TRAIN.total_steps:.0e}".replace("+0", ""),
+                                    help="Env steps per seed."),
+    num_envs: int = typer.Option(_TRAIN.num_envs, help="Training envs per seed."),
+    gradient_steps: int = typer.Option(_TRAIN.gradient_steps, help="Gradient steps per update."),
+    learning_rate: float = typer.Option(_TRAIN.learning_rate, help="RAdam learning rate."),
+    buffer_size: int = typer.Option(_TRAIN.buffer_size,
+                                    help="Replay capacity per seed in 128-step segments."),
+    test_envs: int = typer.Option(_TRAIN.test_envs,
+                                  help="Plain (unshaped) envs each seed is tested on at the end."),
+    seed: int = typer.Option(_TRAIN.seed, help="PRNG seed: same seed and options, same seeds."),
+    out: Path = typer.Option(Path("runs/seeds"), help="Directory to write."),
+    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+) -> None:
+    """Train copies of a strong team toward different behaviours (movement share, ally
+    spread), all at once: seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
+    directory to `qd evolve --seed-policy` to start MAP-Elites from all of them.
+
+    Example: qd seeds --init-policy builtin:2s3z --total-steps 2e5 --out runs/seeds
+    """
+    from dataclasses import replace
+
+    from qd_core.grid import cell_index
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.pretrain import TrainingDiverged
+    from qmix_rl.shaping import SEEDS_CONFIG_FILE, run_seeds
+
+    try:
+        steps = parse_count(total_steps, "--total-steps")
+        train = replace(_TRAIN, total_steps=steps, num_envs=num_envs,
+                        gradient_steps=gradient_steps, learning_rate=learning_rate,
+                        buffer_size=buffer_size, test_envs=test_envs, seed=seed)
+        cfg = SeedsConfig(init_policy=init_policy, weights=(move_weight, spread_weight),
+                          train=train,
+                          targets=tuple(parse_target(t) for t in target) or _SEEDS.targets)
+        cfg.validate()
+        from qmix_rl.checkpoint import load_policy_checkpoint
+
+        load_policy_checkpoint(init_policy)  # a clear error before the directory is made
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    except ValueError as e:
+        raise CliError(f"bad option: {e}") from None
+    out = prepare_out_dir(out, overwrite)
+    k = len(cfg.targets)
+    console.print(f"training {k} seeds from {init_policy} for {train.num_updates * train.steps_per_update:,} "
+                  f"env steps each (all at once), shaping weights {move_weight:g} (movement), "
+                  f"{spread_weight:g} (spread); writing to {out}")
+    columns = (
+        TextColumn("[progress.description]{task.description}"), BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+        TextColumn("{task.fields[rate]:,.0f} steps/s"), TimeElapsedColumn(), TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task("seeds", total=train.num_updates * train.steps_per_update * k, rate=0.0)
+
+        def on_progress(p):
+            bar.update(task, completed=p.env_steps, rate=p.steps_per_second)
+            if not console.is_terminal:
+                console.print(f"{p.env_steps:,}/{p.total_steps:,} env steps (all seeds), "
+                              f"{p.steps_per_second:,.0f} steps/s, mean loss {p.loss:.4g}")
+
+        try:
+            rows = run_seeds(cfg, out, on_progress)
+        except (TrainingDiverged, CheckpointError) as e:
+            discard_unstarted_run(out, (SEEDS_CONFIG_FILE,))
+            raise CliError(str(e)) from None
+        except KeyboardInterrupt:
+            bar.stop()
+            gone = discard_unstarted_run(out, (SEEDS_CONFIG_FILE,))
+            console.print(f"[yellow]interrupted[/]: seeds are written only when all are "
+                          f"trained; {'nothing kept, ' + str(out) + ' removed' if gone else 'nothing kept'}"
+                          f"; run the same command again")
+            raise typer.Exit(code=130) from None
+    import jax.numpy as jnp
+
+    for r in rows:
+        cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
+        console.print(f"seed {r['seed']}: target ({r['target_movement_share']:g}, "
+                      f"{r['target_ally_spread']:g}) -> movement share {r['movement_share']:.2f}, "
+                      f"spread {r['ally_spread']:.2f} (cell {cell}), test win rate "
+                      f"{100 * r['test_win_rate']:.1f}%")
+    console.print(f"done: {k} seeds in {out}; evolve from them with "
+                  f"`qd evolve --seed-policy {out}`")

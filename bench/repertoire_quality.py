@@ -1,0 +1,115 @@
+"""How many *different strong* teams an approach finds in a fixed CPU-time budget.
+
+Runs one approach for `--budget-s` seconds of wall-clock time (seed training, when the
+approach has it, included; compilation included, since a user waits for it too) and, at
+`--checkpoints` evenly spaced points, re-evaluates every filled cell on `--reeval-envs` fresh
+envs (the clock stops meanwhile) and prints: strong cells (re-evaluated win rate >= 80 %),
+the movement-share columns and spread rows they span, their distinct tag sets, coverage and
+QD score. Compare approaches back to back on the same machine, at the same budget.
+
+Approaches:
+  thesis   the thesis' MAP-Elites: 3 PG + 2 Iso+LineDD offspring, seeded with builtin:2s3z
+  seeds    `qd seeds` (eight behaviour-shaped copies of builtin:2s3z, --seed-steps each),
+           then the same MAP-Elites seeded with them and builtin:2s3z
+
+    uv run python bench/repertoire_quality.py --approach seeds --budget-s 480
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from dataclasses import replace
+
+import jax
+import numpy as np
+
+from playstyle_eval.reevaluate import ReevaluationConfig, reevaluate
+from playstyle_eval.summary import summarize_repertoire
+from playstyle_eval.tags import TagThresholds
+from qd_core.emitters import EmitterConfig
+from qd_core.evolve import EvolveConfig, compile_chunks, initial_population, make_evolution
+from qd_core.repertoire import Repertoire
+from qd_core.run import load_seed_policies
+from qmix_rl.memory import release_free_memory
+from qmix_rl.shaping import SeedsConfig, run_seeds, seed_pretrain_defaults
+
+
+def as_repertoire(qdax_repertoire, spec, network) -> Repertoire:
+    return Repertoire(
+        genotypes=jax.tree.map(np.asarray, qdax_repertoire.genotypes),
+        fitness=np.asarray(qdax_repertoire.fitnesses).reshape(-1),
+        descriptor=np.asarray(qdax_repertoire.descriptors),
+        centroid=np.asarray(qdax_repertoire.centroids), spec=spec, network=network,
+        config={}, package_version="bench")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--approach", choices=("thesis", "seeds"), required=True)
+    ap.add_argument("--budget-s", type=float, default=480.0)
+    ap.add_argument("--checkpoints", type=int, default=3)
+    ap.add_argument("--reeval-envs", type=int, default=512)
+    ap.add_argument("--seed-steps", type=float, default=2e5, help="env steps per shaped seed")
+    ap.add_argument("--batch-size", type=int, default=5)
+    ap.add_argument("--pg-offspring", type=int, default=3)
+    ap.add_argument("--random-init", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    start = time.perf_counter()
+    paused = 0.0  # re-evaluation time, not charged to the approach
+    refs = ["builtin:2s3z"]
+    if args.approach == "seeds":
+        out = tempfile.mkdtemp(prefix="bench-seeds-")
+        cfg = SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=int(args.seed_steps),
+                                        seed=args.seed))
+        rows = run_seeds(cfg, out)
+        print(f"seeds trained in {time.perf_counter() - start:.0f} s:", flush=True)
+        for r in rows:
+            print(f"  target ({r['target_movement_share']}, {r['target_ally_spread']}) -> "
+                  f"({r['movement_share']:.2f}, {r['ally_spread']:.2f}), test win rate "
+                  f"{100 * r['test_win_rate']:.0f}%", flush=True)
+        refs = [out, *refs]
+    seeds, network = load_seed_policies(refs, "2s3z")
+    cfg = EvolveConfig(
+        total_steps=10**12, random_init=args.random_init, seed=args.seed, chunk_iterations=5,
+        network=network, emitter=EmitterConfig(
+            pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring))
+    ev = make_evolution(cfg)
+    k_pop, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
+    population = initial_population(ev.nets, cfg.random_init, seeds, k_pop)
+    rep_t, emit_t, _ = jax.eval_shape(ev.init, population, k_init)
+    run_chunk = compile_chunks(ev, rep_t, emit_t, key)
+    repertoire, emitter_state, _ = ev.init(population, k_init)
+    release_free_memory()
+    thresholds = TagThresholds()
+    reeval = ReevaluationConfig(num_envs=args.reeval_envs)
+    print(f"approach {args.approach}: {len(seeds)} seed policies, batch {args.batch_size} "
+          f"({args.pg_offspring} PG), budget {args.budget_s:.0f} s", flush=True)
+    print("elapsed_s,iterations,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
+    iteration, marks = 0, [args.budget_s * (i + 1) / args.checkpoints
+                           for i in range(args.checkpoints)]
+    for mark in marks:
+        while time.perf_counter() - start - paused < mark:
+            repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key,
+                                                                cfg.chunk_iterations)
+            jax.block_until_ready(repertoire)
+            iteration += cfg.chunk_iterations
+        elapsed = time.perf_counter() - start - paused
+        t0 = time.perf_counter()
+        rep = as_repertoire(repertoire, ev.team_env.spec, network)
+        cells = [int(c) for c in rep.cells()]
+        table = reevaluate(rep, cells, reeval, thresholds)
+        s = summarize_repertoire(table, thresholds.min_episode_share)
+        paused += time.perf_counter() - t0
+        coverage = 100 * len(cells) / rep.fitness.size
+        qd = float(np.sum(rep.fitness[cells] + 1.0))
+        print(f"{elapsed:.0f},{iteration},{coverage:.0f},{qd:.2f},{len(s.strong_cells)},"
+              f"{len(s.columns)},{len(s.rows)},{len(s.tag_sets)}", flush=True)
+        print(f"  {s.line()}; cells {list(s.strong_cells)}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

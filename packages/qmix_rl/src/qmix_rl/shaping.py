@@ -1,0 +1,288 @@
+"""Behaviour-shaped seeds: copies of a strong team, each trained a little further toward its
+own target behaviour, so that MAP-Elites starts from strong teams spread over the grid
+instead of from one.
+
+A seed's training reward is the env reward plus a small per-step bonus for acting like its
+target (movement share, ally spread; the QD descriptors, measured per step as scoring
+measures them over an episode):
+
+    bonus = -(w_move * |movement share - target| + w_spread * |ally spread / 8 - target|)
+
+Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
+judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
+once, vmapped over targets, in one compiled program; each has its own envs, replay buffer and
+optimiser, and starts from the same `init_policy`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qmix_rl.config import PretrainConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.memory import release_free_memory
+from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.rollout import (
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, behaviour_descriptors, greedy_rollout,
+    mean_pairwise_distance,
+)
+from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
+
+# Either side of the bundled 2s3z policy's movement share (~0.3): a target is a direction
+# to pull in, and winning pulls back, so a seed lands between its target and its start. The
+# spread coordinate matters only with a spread weight (off by default, see SeedsConfig).
+DEFAULT_TARGETS: tuple[tuple[float, float], ...] = (
+    (0.0, 0.4), (0.1, 0.4), (0.6, 0.4), (0.9, 0.4),
+)
+
+
+def seed_pretrain_defaults() -> PretrainConfig:
+    """Training settings of a seed: the CPU-sized recipe of the bundled policy, a small
+    replay (one per seed) and little exploration, since every seed starts strong."""
+    return PretrainConfig(
+        total_steps=200_000, num_envs=16, gradient_steps=2, learning_rate=3e-4,
+        buffer_size=500, learning_starts=2_048, eps_start=0.2, eps_finish=0.05,
+        eps_decay=0.5, test_envs=128, train_matmul_dtype="float32",
+    )
+
+
+@dataclass(frozen=True)
+class SeedsConfig:
+    """One `qd seeds` run. `train.total_steps` is per seed; `train.network` is replaced by
+    the init policy's sizes."""
+
+    init_policy: str = "builtin:2s3z"
+    targets: tuple[tuple[float, float], ...] = DEFAULT_TARGETS
+    # (movement, spread). On 2s3z from the bundled policy, 2e5 steps of a spread term
+    # (weights 0.05 to 0.25) lowered the win rate without moving the spread, while the
+    # movement term moved the movement share by up to 0.15 and kept most of the wins.
+    weights: tuple[float, float] = (0.05, 0.0)
+    train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
+
+    def __post_init__(self):  # JSON gives lists
+        object.__setattr__(self, "targets", tuple(tuple(map(float, t)) for t in self.targets))
+        object.__setattr__(self, "weights", tuple(map(float, self.weights)))
+
+    def validate(self) -> None:
+        if not self.targets:
+            raise ValueError("give at least one behaviour target")
+        for t in self.targets:
+            if len(t) != 2 or not all(0.0 <= x <= 1.0 for x in t):
+                raise ValueError(f"a target is (movement share, ally spread), each in [0, 1]; "
+                                 f"got {list(t)}")
+        if len(self.weights) != 2 or not all(w >= 0 for w in self.weights) \
+                or not any(self.weights):
+            raise ValueError(f"the shaping weights (movement, spread) must be >= 0 and not "
+                             f"both 0, got {list(self.weights)}")
+        self.train.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SeedsConfig":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown seeds settings: {sorted(unknown)}")
+        if "train" in d:
+            d["train"] = PretrainConfig.from_dict(d["train"])
+        return cls(**d)
+
+
+class ShapedState(NamedTuple):
+    smax: Any  # JaxMARL's env state
+    target: jax.Array  # (2,) this env's team's target
+    weights: jax.Array  # (2,) its shaping weights
+
+
+def step_behaviour(smax_state, actions: jax.Array, num_allies: int):
+    """This step's (movement share, defined?) and (ally spread / 8, defined?) over the alive
+    allies, before the step: the descriptors' per-step terms."""
+    units = smax_state.state
+    alive = units.unit_alive[:num_allies]
+    moves = jnp.sum(alive & (actions < NUM_MOVE_ACTIONS))
+    acted = moves + jnp.sum(alive & (actions >= FIRST_ATTACK_ACTION))
+    share = moves / jnp.maximum(acted, 1)
+    spread, has_pair = mean_pairwise_distance(units.unit_positions[:num_allies], alive)
+    return (share, acted > 0), (jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0), has_pair)
+
+
+def behaviour_bonus(smax_state, actions, target, weights, num_allies: int) -> jax.Array:
+    (share, has_share), (spread, has_spread) = step_behaviour(smax_state, actions, num_allies)
+    return -(weights[0] * jnp.where(has_share, jnp.abs(share - target[0]), 0.0)
+             + weights[1] * jnp.where(has_spread, jnp.abs(spread - target[1]), 0.0))
+
+
+class ShapedTeamEnv(TeamEnv):
+    """TeamEnv whose reward carries the behaviour bonus. The target and weight live in the
+    env state (a `ShapedState`), so one compiled program serves every target; set them after
+    reset. Observations are the plain ones: a seed is an ordinary team."""
+
+    def reset(self, key: jax.Array):
+        obs, world, avail, smax = super().reset(key)
+        return obs, world, avail, ShapedState(smax, jnp.zeros(2), jnp.zeros(2))
+
+    def step(self, key: jax.Array, state: ShapedState, actions: jax.Array, auto_reset: bool):
+        if auto_reset:
+            raise ValueError("ShapedTeamEnv steps through step_batch_auto_reset")
+        bonus = behaviour_bonus(state.smax, actions, state.target, state.weights,
+                                self.num_agents)
+        obs, world, avail, smax, reward, done = super().step(key, state.smax, actions, False)
+        return obs, world, avail, state._replace(smax=smax), reward + bonus, done
+
+    def step_batch_auto_reset(self, keys: jax.Array, states: ShapedState, actions: jax.Array):
+        obs, world, avail, new, reward, done = super().step_batch_auto_reset(keys, states, actions)
+        # A fresh episode keeps its env's target and weights (reset would zero them).
+        new = new._replace(target=states.target, weights=states.weights)
+        return obs, world, avail, new, reward, done
+
+
+class SeedTrainer(NamedTuple):
+    # (key, init params) -> TrainState with a leading seed axis
+    init: Callable
+    # (states, n updates) -> (states, mean loss per seed)
+    run_updates: Callable
+    # (stacked params, key) -> (win rate (K,), descriptors (K, 2)) on the plain env
+    evaluate: Callable
+    num_updates: int
+
+
+def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
+    """The compiled pieces of a seeds run; `nets` are the init policy's networks."""
+    cfg.validate()
+    train = cfg.train
+    plain_env = TeamEnv(train.scenario)
+    shaped_env = ShapedTeamEnv(train.scenario)
+    trainer = make_pretrainer(train, shaped_env, nets)
+    tx = make_optimizer(train)
+    targets = jnp.asarray(cfg.targets, jnp.float32)
+    k = targets.shape[0]
+
+    @jax.jit
+    def init(key, params: TeamParams) -> TrainState:
+        def one(key, target):
+            ts = trainer.init(key)
+            n = train.num_envs
+            env_state = ts.envs.env_state._replace(
+                target=jnp.broadcast_to(target, (n, 2)),
+                weights=jnp.broadcast_to(jnp.asarray(cfg.weights, jnp.float32), (n, 2)))
+            # Copies, not the same buffers: params and target are updated (donated) apart.
+            return ts._replace(params=jax.tree.map(jnp.copy, params),
+                               target_params=jax.tree.map(jnp.copy, params),
+                               opt_state=tx.init(params),
+                               envs=ts.envs._replace(env_state=env_state))
+        return jax.vmap(one)(jax.random.split(key, k), targets)
+
+    @jax.jit
+    def run_updates(states: TrainState, n):
+        states, metrics = jax.vmap(trainer.run_updates, in_axes=(0, None))(states, n)
+        loss = metrics.loss_sum / jnp.maximum(metrics.trained_updates, 1)
+        return states, loss
+
+    @jax.jit
+    def evaluate(stacked: TeamParams, key):
+        def one(params):
+            stats = greedy_rollout(plain_env, nets, params, key, train.test_envs).stats
+            return jnp.mean(stats.won), behaviour_descriptors(stats)
+        # One seed after another: every rollout is already batched over test envs.
+        return jax.lax.map(one, stacked)
+
+    return SeedTrainer(init, run_updates, evaluate, train.num_updates)
+
+
+def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable:
+    """`run_updates` compiled before the replay buffers exist (see train.compile_updates)."""
+    compiled = trainer.run_updates.lower(template, 1).compile()
+    release_free_memory()
+    return compiled
+
+
+# --- a seeds run on disk --------------------------------------------------------------------
+
+SEEDS_FILE = "seeds.csv"
+SEEDS_CONFIG_FILE = "config.json"
+SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", "test_win_rate",
+                 "movement_share", "ally_spread")
+
+
+def seed_file(i: int) -> str:
+    return f"seed_{i}.safetensors"
+
+
+@dataclass
+class SeedsProgress:
+    env_steps: int  # over all seeds
+    total_steps: int
+    steps_per_second: float
+    loss: float  # mean over seeds of the last chunk's loss
+
+
+def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None] = lambda p: None,
+              progress_chunks: int = 10) -> list[dict]:
+    """Train one seed per target from `cfg.init_policy` and write into `out` (which must
+    exist) seed_<i>.safetensors, seeds.csv (target, test win rate and descriptors of each
+    seed on `train.test_envs` plain envs) and config.json. Nothing but config.json exists
+    before training ends; every file is written atomically. Returns the seeds.csv rows."""
+    import json
+    import time
+    from dataclasses import replace
+    from pathlib import Path
+
+    import numpy as np
+
+    from qmix_rl.checkpoint import (
+        atomic_write_csv, atomic_write_text, load_policy_checkpoint, save_policy,
+    )
+
+    out = Path(out)
+    base = load_policy_checkpoint(cfg.init_policy)
+    cfg = replace(cfg, train=replace(cfg.train, scenario=base.spec.scenario,
+                                     network=base.network).resolved())
+    cfg.validate()
+    team_env = TeamEnv(cfg.train.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.train.network, cfg.train.train_matmul_dtype)
+    trainer = make_seed_trainer(cfg, nets)
+    key = jax.random.PRNGKey(cfg.train.seed)
+    k_init, k_test = jax.random.split(key)
+    params = jax.tree.map(jnp.asarray, base.params)
+    run_updates = compile_seed_updates(trainer, jax.eval_shape(trainer.init, k_init, params))
+    atomic_write_text(out / SEEDS_CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
+    states = trainer.init(k_init, params)
+    release_free_memory()
+
+    k = len(cfg.targets)
+    per_update = cfg.train.steps_per_update * k
+    chunk = max(1, trainer.num_updates // progress_chunks)
+    done, start = 0, time.perf_counter()
+    while done < trainer.num_updates:
+        n = min(chunk, trainer.num_updates - done)
+        states, loss = run_updates(states, n)
+        done += n
+        loss = np.asarray(loss)
+        if not np.all(np.isfinite(loss)):
+            from qmix_rl.pretrain import TrainingDiverged
+
+            raise TrainingDiverged(f"a seed's QMIX loss became {loss.tolist()}; nothing was "
+                                   f"kept. Try a lower --learning-rate or --weights.")
+        on_progress(SeedsProgress(done * per_update, trainer.num_updates * per_update,
+                                  done * per_update / max(time.perf_counter() - start, 1e-9),
+                                  float(np.mean(loss))))
+    won, desc = jax.device_get(trainer.evaluate(states.params, k_test))
+    rows = []
+    for i, target in enumerate(cfg.targets):
+        seed_params = jax.tree.map(lambda x, i=i: x[i], states.params)
+        save_policy(out / seed_file(i), seed_params, team_env.spec, cfg.train.network,
+                    cfg.train.to_dict(), extra={
+                        "behaviour_target": list(target), "behaviour_weights": list(cfg.weights),
+                        "init_policy": cfg.init_policy, "test_win_rate": float(won[i])})
+        rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target[0],
+                         target_ally_spread=target[1], test_win_rate=round(float(won[i]), 4),
+                         movement_share=round(float(desc[i, 0]), 4),
+                         ally_spread=round(float(desc[i, 1]), 4)))
+    atomic_write_csv(out / SEEDS_FILE, SEEDS_COLUMNS, rows)  # last: marks the run complete
+    return rows
