@@ -1,6 +1,6 @@
 """JaxMARL's own QMIX learning curve on the `qd pretrain` test protocol, next to one of ours.
 
-Issue 2 asks for our curve "next to that reference (same steps, same test protocol)". This
+Our learning curve is compared with JaxMARL's at the same steps and test protocol. This
 runs JaxMARL's `baselines/QLearning/qmix_rnn.py` (imported, not copied; see
 jaxmarl_reference.py) at the thesis configuration, or the options given, with its greedy
 tests every `--test-every` of training over `--test-envs` envs, and writes the tests as a CSV

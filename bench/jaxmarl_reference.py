@@ -1,8 +1,8 @@
 """Env steps/s of JaxMARL's own QMIX training loop and of ours, timed in one process.
 
-Issue 2's speed targets are relative to JaxMARL's `baselines/QLearning/qmix_rnn.py`. This
-2-core machine's speed drifts by up to 25 % within an hour, so figures from separate runs
-(or from another day) cannot settle a 1.3x question: here the two loops alternate, round by
+Speed is compared with JaxMARL's `baselines/QLearning/qmix_rnn.py`. A shared 2-core
+machine's speed drifts by up to 25 % within an hour, so figures from separate runs
+(or from another hour) cannot settle a 1.3x question: here the two loops alternate, round by
 round, in the same process and on the same jax. The script is not in the jaxmarl wheel; pass
 a checkout's copy (this script was written against its version at commit 014b4f0). It is
 imported, not copied, and run with its own `make_train`:

@@ -1,6 +1,6 @@
 """Env steps/s of the pretraining loop with float32 against bfloat16 matmuls, side by side.
 
-This 2-core machine's speed drifts by up to 25 % within an hour, so two runs of
+A shared 2-core machine's speed drifts by up to 25 % within an hour, so two runs of
 `bench/pretrain_throughput.py` cannot tell a 1.3x question apart from the drift: here both
 loops are compiled in one process and alternate, round by round, as `qd pretrain` runs them
 (learning_starts 0, so every update takes its gradient steps).

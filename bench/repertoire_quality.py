@@ -9,7 +9,7 @@ QD score. Compare approaches back to back on the same machine, at the same budge
 
 Approaches:
   thesis   the thesis' MAP-Elites: 3 PG + 2 Iso+LineDD offspring, seeded with builtin:2s3z
-  seeds    `qd seeds` (eight behaviour-shaped copies of builtin:2s3z, --seed-steps each),
+  seeds    `qd seeds` (four behaviour-shaped copies of builtin:2s3z, --seed-steps each),
            then the same MAP-Elites seeded with them and builtin:2s3z
 
     uv run python bench/repertoire_quality.py --approach seeds --budget-s 480
@@ -68,7 +68,7 @@ def main() -> None:
         rows = run_seeds(cfg, out)
         print(f"seeds trained in {time.perf_counter() - start:.0f} s:", flush=True)
         for r in rows:
-            print(f"  target ({r['target_movement_share']}, {r['target_ally_spread']}) -> "
+            print(f"  target movement share {r['target_movement_share']} -> "
                   f"({r['movement_share']:.2f}, {r['ally_spread']:.2f}), test win rate "
                   f"{100 * r['test_win_rate']:.0f}%", flush=True)
         refs = [out, *refs]

@@ -105,14 +105,14 @@ def test_iso_line_offspring_differ_by_the_expected_scale():
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
     x1 = jax.random.normal(k1, (8, 20_000))
     x2 = x1 + jax.random.normal(k2, (8, 20_000))
-    child = ga_variation(cfg, num_agents=5)(x1, x2, k3)
+    child = ga_variation(cfg)(x1, x2, k3)
     diff, d = np.asarray(child - x1), np.asarray(x2 - x1)
     # Split each offspring's change into the part along (x2 - x1) and the rest.
     along = (diff * d).sum(1) / (d * d).sum(1)
     residual = diff - along[:, None] * d
     assert np.allclose(residual.std(1), cfg.iso_sigma, rtol=0.05)
     assert 0.2 * cfg.line_sigma < np.abs(along).mean() < 3 * cfg.line_sigma
-    same = ga_variation(cfg, num_agents=5)(x1, x1, k3)  # identical parents: iso noise only
+    same = ga_variation(cfg)(x1, x1, k3)  # identical parents: iso noise only
     assert np.allclose(np.asarray(same - x1).std(1), cfg.iso_sigma, rtol=0.05)
 
 

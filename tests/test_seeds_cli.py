@@ -24,8 +24,8 @@ def invoke(*args):
 
 def test_seeds_write_one_policy_per_target_that_evolve_reads(tiny_run, tmp_path):
     out = tmp_path / "seeds"
-    args = ["seeds", "--init-policy", tiny_run / "policy.safetensors", "--target", "0.1,0.4",
-            "--target", "0.8,0.4", *TINY_SEEDS, "--out", out]
+    args = ["seeds", "--init-policy", tiny_run / "policy.safetensors", "--target", "0.1",
+            "--target", "0.8", *TINY_SEEDS, "--out", out]
     result = invoke(*args)
     assert result.exit_code == 0, result.output
     table = pd.read_csv(out / "seeds.csv")
@@ -33,7 +33,7 @@ def test_seeds_write_one_policy_per_target_that_evolve_reads(tiny_run, tmp_path)
     assert table["target_movement_share"].tolist() == [0.1, 0.8]
     assert table["test_win_rate"].between(0, 1).all()
     ck = load_policy_checkpoint(out / "seed_1.safetensors")
-    assert ck.extra["behaviour_target"] == [0.8, 0.4] and ck.network == TINY_NET
+    assert ck.extra["behaviour_target"] == 0.8 and ck.network == TINY_NET
     params, network = load_seed_policies([str(out)], "2s3z")
     assert len(params) == 2 and network == TINY_NET
     assert "qd evolve --seed-policy" in " ".join(result.output.split())
@@ -49,10 +49,10 @@ def test_a_directory_without_policies_is_a_clean_seed_error(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--target", "1.5,0.2"], "each in [0, 1]"),
-    (["--target", "fast"], "--target is 'movement share,ally spread'"),
+    (["--target", "1.5"], "a target is a movement share in [0, 1], got 1.5"),
+    (["--target", "fast"], "'fast' is not a valid float"),
     (["--init-policy", "nowhere.safetensors"], "does not exist"),
-    (["--move-weight", "0", "--spread-weight", "0"], "not both 0"),
+    (["--weight", "0"], "the shaping weight must be positive"),
     (["--total-steps", "10"], "less than one rollout"),
 ])
 def test_bad_seeds_options_fail_cleanly(args, message, tmp_path):

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Issue 2's GPU check in one device call: the thesis configuration of `qd pretrain`
+# The thesis pretraining on a GPU machine in one call: the thesis configuration of `qd pretrain`
 # (2s3z, hidden 256, 16 envs, 8 gradient steps, tests of 512 envs every 5 %) for up to
 # TOTAL_STEPS env steps, stopped with Ctrl-C's signal after BUDGET_S seconds so that the
 # last good policy and the learning curve so far come back under $OUT.
 #
-# Here, first: bash bench/device/wheels.sh   (fills the git-ignored .whl/)
+# On a connected machine, first: bash bench/device/wheels.sh   (fills the git-ignored .whl/)
 # Then the device tool's run, with carry [".whl"] and timeout_s 600 (install ~0.5 min, bench
 # ~1.5 min, BUDGET_S, copying; a 10-minute call leaves room for the defaults):
 #     bash bench/device/thesis_pretrain.sh

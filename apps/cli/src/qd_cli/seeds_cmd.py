@@ -15,29 +15,16 @@ from qmix_rl.shaping import SeedsConfig, seed_pretrain_defaults
 _SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()
 
 
-def parse_target(text: str) -> tuple[float, float]:
-    try:
-        m, s = (float(x) for x in text.replace(" ", "").split(","))
-    except ValueError:
-        raise CliError(f"--target is 'movement share,ally spread', e.g. 0.6,0.3; got {text!r}") \
-            from None
-    return m, s
-
-
 def seeds(
     init_policy: str = typer.Option(
         _SEEDS.init_policy, help="The strong team every seed starts from (checkpoint path or "
                                  "builtin:<scenario>); its network sizes are kept."),
-    target: List[str] = typer.Option(
-        [], help="A behaviour target 'movement share,ally spread' (each in [0, 1]) for one seed; "
-                 "repeatable. Default: eight targets around the grid: "
-                 + "; ".join(f"{m:g},{s:g}" for m, s in _SEEDS.targets) + "."),
-    move_weight: float = typer.Option(
-        _SEEDS.weights[0], help="Per-step shaping weight of the movement-share term: reward - "
-                                "move_weight x |movement share - target| - spread_weight x "
-                                "|ally spread - target|."),
-    spread_weight: float = typer.Option(
-        _SEEDS.weights[1], help="Per-step shaping weight of the ally-spread term."),
+    target: List[float] = typer.Option(
+        [], help="A target movement share in [0, 1] for one seed; repeatable. Default: "
+                 + ", ".join(f"{t:g}" for t in _SEEDS.targets) + "."),
+    weight: float = typer.Option(
+        _SEEDS.weight, help="Per-step shaping weight: reward - weight x |movement share - "
+                            "target|."),
     total_steps: str = typer.Option(f"{_TRAIN.total_steps:.0e}".replace("+0", ""),
                                     help="Env steps per seed."),
     num_envs: int = typer.Option(_TRAIN.num_envs, help="Training envs per seed."),
@@ -51,8 +38,7 @@ def seeds(
     out: Path = typer.Option(Path("runs/seeds"), help="Directory to write."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
 ) -> None:
-    """Train copies of a strong team toward different behaviours (movement share, ally
-    spread), all at once: seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
+    """Train copies of a strong team toward different movement shares, all at once: seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
     directory to `qd evolve --seed-policy` to start MAP-Elites from all of them.
 
     Example: qd seeds --init-policy builtin:2s3z --total-steps 2e5 --out runs/seeds
@@ -69,9 +55,8 @@ def seeds(
         train = replace(_TRAIN, total_steps=steps, num_envs=num_envs,
                         gradient_steps=gradient_steps, learning_rate=learning_rate,
                         buffer_size=buffer_size, test_envs=test_envs, seed=seed)
-        cfg = SeedsConfig(init_policy=init_policy, weights=(move_weight, spread_weight),
-                          train=train,
-                          targets=tuple(parse_target(t) for t in target) or _SEEDS.targets)
+        cfg = SeedsConfig(init_policy=init_policy, weight=weight, train=train,
+                          targets=tuple(target) or _SEEDS.targets)
         cfg.validate()
         from qmix_rl.checkpoint import load_policy_checkpoint
 
@@ -83,8 +68,7 @@ def seeds(
     out = prepare_out_dir(out, overwrite)
     k = len(cfg.targets)
     console.print(f"training {k} seeds from {init_policy} for {train.num_updates * train.steps_per_update:,} "
-                  f"env steps each (all at once), shaping weights {move_weight:g} (movement), "
-                  f"{spread_weight:g} (spread); writing to {out}")
+                  f"env steps each (all at once), shaping weight {weight:g}; writing to {out}")
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
         TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
@@ -115,8 +99,8 @@ def seeds(
 
     for r in rows:
         cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
-        console.print(f"seed {r['seed']}: target ({r['target_movement_share']:g}, "
-                      f"{r['target_ally_spread']:g}) -> movement share {r['movement_share']:.2f}, "
+        console.print(f"seed {r['seed']}: target movement share {r['target_movement_share']:g} "
+                      f"-> {r['movement_share']:.2f}, "
                       f"spread {r['ally_spread']:.2f} (cell {cell}), test win rate "
                       f"{100 * r['test_win_rate']:.1f}%")
     console.print(f"done: {k} seeds in {out}; evolve from them with "

@@ -58,6 +58,8 @@ def seed_learning_curves(run_dir: Path, seed_refs: list[str]) -> list[tuple[str,
             continue
         if ref.startswith(BUILTIN_PREFIX):
             candidates = [path.with_name(f"{path.stem}_learning_curve.png")]
+        elif path.is_dir():  # a `qd pretrain` run directory
+            candidates = [path / "learning_curve.png"]
         else:
             # Seed paths are recorded as given, relative to where `qd evolve` ran.
             candidates = [path.parent / "learning_curve.png",

@@ -41,11 +41,6 @@ class EmitterConfig:
     buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
-    # Extra Gaussian noise on the two parts of a team that read most directly as its style
-    # (0: the thesis' Iso+LineDD alone): the first layer's rows that take each ally's one-hot
-    # id, i.e. the allies' roles, and the Q head's bias, i.e. the team's action preferences.
-    role_sigma: float = 0.0
-    preference_sigma: float = 0.0
     # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
     # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
     # compiles its own gradient step.
@@ -142,36 +137,9 @@ class QmixPGEmitter(Emitter):
         return emitter_state.replace(buffer=add(emitter_state.buffer, segments))
 
 
-def style_mutation(params: TeamParams, key, num_agents: int, role_sigma: float,
-                   preference_sigma: float) -> TeamParams:
-    """Noise on a batch of teams' roles (the agent-id rows of the first layer's kernel, the
-    last `num_agents` input rows, see qmix_rl.env.TeamEnv.team_obs) and action preferences
-    (the Q head's bias); everything else is left as it is."""
-    k_role, k_pref = jax.random.split(key)
-    layers = params.agent["params"]
-    first, head = layers["Dense_0"], layers["Dense_1"]
-    kernel = first["kernel"]  # (batch, obs_size, hidden)
-    role_noise = role_sigma * jax.random.normal(k_role, kernel.shape[:1] + (num_agents,)
-                                                + kernel.shape[2:])
-    kernel = kernel.at[:, -num_agents:].add(role_noise)
-    bias = head["bias"] + preference_sigma * jax.random.normal(k_pref, head["bias"].shape)
-    agent = {**params.agent, "params": {**layers, "Dense_0": {**first, "kernel": kernel},
-                                        "Dense_1": {**head, "bias": bias}}}
-    return params._replace(agent=agent)
-
-
-def ga_variation(cfg: EmitterConfig, num_agents: int):
-    """Iso+LineDD (eq 3.6): x1 + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (x2 - x1),
-    then the style mutation when its sigmas are set."""
-    isoline = partial(isoline_variation, iso_sigma=cfg.iso_sigma, line_sigma=cfg.line_sigma)
-    if not (cfg.role_sigma or cfg.preference_sigma):
-        return isoline
-
-    def variation(x1, x2, key):
-        k_line, k_style = jax.random.split(key)
-        return style_mutation(isoline(x1, x2, k_line), k_style, num_agents, cfg.role_sigma,
-                              cfg.preference_sigma)
-    return variation
+def ga_variation(cfg: EmitterConfig):
+    """Iso+LineDD (eq 3.6): x1 + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (x2 - x1)."""
+    return partial(isoline_variation, iso_sigma=cfg.iso_sigma, line_sigma=cfg.line_sigma)
 
 
 def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
@@ -179,7 +147,7 @@ def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
     """PG and Iso+LineDD offspring side by side through QDax's MultiEmitter."""
     ga = MixingEmitter(
         mutation_fn=lambda x, k: x,  # unused: every GA offspring is a variation (eq 3.6)
-        variation_fn=ga_variation(cfg, nets.spec.num_agents),
+        variation_fn=ga_variation(cfg),
         variation_percentage=1.0,
         batch_size=cfg.ga_offspring,
     )

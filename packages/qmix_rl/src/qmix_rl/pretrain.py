@@ -181,7 +181,7 @@ def run_pretraining(
 
     def save_train_state() -> None:
         # Only at tests: there the loss average restarts, so the state is all there is. The
-        # 2 GB replay buffer of the default size takes ~7 s to write and sync here, which
+        # 2 GB replay buffer of the default size takes 2-11 s to write and sync, which
         # would be 6 % of a CPU-sized run testing every 2 minutes: after the first save of
         # this process, save only once the training since the last one is STATE_SAVE_GAP
         # times what that save took (at most ~5 % of the time goes to saving).

@@ -1,12 +1,15 @@
 """Behaviour-shaped seeds: copies of a strong team, each trained a little further toward its
-own target behaviour, so that MAP-Elites starts from strong teams spread over the grid
+own target movement share, so that MAP-Elites starts from strong teams spread over the grid
 instead of from one.
 
 A seed's training reward is the env reward plus a small per-step bonus for acting like its
-target (movement share, ally spread; the QD descriptors, measured per step as scoring
-measures them over an episode):
+target, measured per step as the movement-share descriptor measures a whole episode:
 
-    bonus = -(w_move * |movement share - target| + w_spread * |ally spread / 8 - target|)
+    bonus = -weight * |movement / (movement + attack) actions of the alive allies - target|
+
+(A second term toward a target ally spread, weights 0.05 to 0.25, was tried from the bundled
+2s3z policy: over 2e5 steps it lowered the win rate without moving the spread, so the
+shaping stays on the axis it does move.)
 
 Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
 judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
@@ -27,17 +30,13 @@ from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, behaviour_descriptors, greedy_rollout,
-    mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, behaviour_descriptors, greedy_rollout,
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
 # Either side of the bundled 2s3z policy's movement share (~0.3): a target is a direction
-# to pull in, and winning pulls back, so a seed lands between its target and its start. The
-# spread coordinate matters only with a spread weight (off by default, see SeedsConfig).
-DEFAULT_TARGETS: tuple[tuple[float, float], ...] = (
-    (0.0, 0.4), (0.1, 0.4), (0.6, 0.4), (0.9, 0.4),
-)
+# to pull in, and winning pulls back, so a seed lands between its target and its start.
+DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
 
 def seed_pretrain_defaults() -> PretrainConfig:
@@ -56,28 +55,21 @@ class SeedsConfig:
     the init policy's sizes."""
 
     init_policy: str = "builtin:2s3z"
-    targets: tuple[tuple[float, float], ...] = DEFAULT_TARGETS
-    # (movement, spread). On 2s3z from the bundled policy, 2e5 steps of a spread term
-    # (weights 0.05 to 0.25) lowered the win rate without moving the spread, while the
-    # movement term moved the movement share by up to 0.15 and kept most of the wins.
-    weights: tuple[float, float] = (0.05, 0.0)
+    targets: tuple[float, ...] = DEFAULT_TARGETS  # movement shares, one seed each
+    weight: float = 0.05
     train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
 
     def __post_init__(self):  # JSON gives lists
-        object.__setattr__(self, "targets", tuple(tuple(map(float, t)) for t in self.targets))
-        object.__setattr__(self, "weights", tuple(map(float, self.weights)))
+        object.__setattr__(self, "targets", tuple(map(float, self.targets)))
 
     def validate(self) -> None:
         if not self.targets:
             raise ValueError("give at least one behaviour target")
         for t in self.targets:
-            if len(t) != 2 or not all(0.0 <= x <= 1.0 for x in t):
-                raise ValueError(f"a target is (movement share, ally spread), each in [0, 1]; "
-                                 f"got {list(t)}")
-        if len(self.weights) != 2 or not all(w >= 0 for w in self.weights) \
-                or not any(self.weights):
-            raise ValueError(f"the shaping weights (movement, spread) must be >= 0 and not "
-                             f"both 0, got {list(self.weights)}")
+            if not 0.0 <= t <= 1.0:
+                raise ValueError(f"a target is a movement share in [0, 1], got {t}")
+        if not self.weight > 0:
+            raise ValueError(f"the shaping weight must be positive, got {self.weight}")
         self.train.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -96,26 +88,22 @@ class SeedsConfig:
 
 class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state
-    target: jax.Array  # (2,) this env's team's target
-    weights: jax.Array  # (2,) its shaping weights
+    target: jax.Array  # () this env's team's target movement share
+    weight: jax.Array  # () its shaping weight
 
 
-def step_behaviour(smax_state, actions: jax.Array, num_allies: int):
-    """This step's (movement share, defined?) and (ally spread / 8, defined?) over the alive
-    allies, before the step: the descriptors' per-step terms."""
-    units = smax_state.state
-    alive = units.unit_alive[:num_allies]
+def step_movement_share(smax_state, actions: jax.Array, num_allies: int):
+    """This step's movement share over the alive allies ("stop" counts as neither), and
+    whether any of them moved or attacked: the descriptor's per-step term."""
+    alive = smax_state.state.unit_alive[:num_allies]
     moves = jnp.sum(alive & (actions < NUM_MOVE_ACTIONS))
     acted = moves + jnp.sum(alive & (actions >= FIRST_ATTACK_ACTION))
-    share = moves / jnp.maximum(acted, 1)
-    spread, has_pair = mean_pairwise_distance(units.unit_positions[:num_allies], alive)
-    return (share, acted > 0), (jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0), has_pair)
+    return moves / jnp.maximum(acted, 1), acted > 0
 
 
-def behaviour_bonus(smax_state, actions, target, weights, num_allies: int) -> jax.Array:
-    (share, has_share), (spread, has_spread) = step_behaviour(smax_state, actions, num_allies)
-    return -(weights[0] * jnp.where(has_share, jnp.abs(share - target[0]), 0.0)
-             + weights[1] * jnp.where(has_spread, jnp.abs(spread - target[1]), 0.0))
+def behaviour_bonus(smax_state, actions, target, weight, num_allies: int) -> jax.Array:
+    share, defined = step_movement_share(smax_state, actions, num_allies)
+    return -weight * jnp.where(defined, jnp.abs(share - target), 0.0)
 
 
 class ShapedTeamEnv(TeamEnv):
@@ -125,20 +113,20 @@ class ShapedTeamEnv(TeamEnv):
 
     def reset(self, key: jax.Array):
         obs, world, avail, smax = super().reset(key)
-        return obs, world, avail, ShapedState(smax, jnp.zeros(2), jnp.zeros(2))
+        return obs, world, avail, ShapedState(smax, jnp.zeros(()), jnp.zeros(()))
 
     def step(self, key: jax.Array, state: ShapedState, actions: jax.Array, auto_reset: bool):
         if auto_reset:
             raise ValueError("ShapedTeamEnv steps through step_batch_auto_reset")
-        bonus = behaviour_bonus(state.smax, actions, state.target, state.weights,
+        bonus = behaviour_bonus(state.smax, actions, state.target, state.weight,
                                 self.num_agents)
         obs, world, avail, smax, reward, done = super().step(key, state.smax, actions, False)
         return obs, world, avail, state._replace(smax=smax), reward + bonus, done
 
     def step_batch_auto_reset(self, keys: jax.Array, states: ShapedState, actions: jax.Array):
         obs, world, avail, new, reward, done = super().step_batch_auto_reset(keys, states, actions)
-        # A fresh episode keeps its env's target and weights (reset would zero them).
-        new = new._replace(target=states.target, weights=states.weights)
+        # A fresh episode keeps its env's target and weight (reset would zero them).
+        new = new._replace(target=states.target, weight=states.weight)
         return obs, world, avail, new, reward, done
 
 
@@ -169,8 +157,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
             ts = trainer.init(key)
             n = train.num_envs
             env_state = ts.envs.env_state._replace(
-                target=jnp.broadcast_to(target, (n, 2)),
-                weights=jnp.broadcast_to(jnp.asarray(cfg.weights, jnp.float32), (n, 2)))
+                target=jnp.full((n,), target), weight=jnp.full((n,), cfg.weight, jnp.float32))
             # Copies, not the same buffers: params and target are updated (donated) apart.
             return ts._replace(params=jax.tree.map(jnp.copy, params),
                                target_params=jax.tree.map(jnp.copy, params),
@@ -206,8 +193,8 @@ def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable
 
 SEEDS_FILE = "seeds.csv"
 SEEDS_CONFIG_FILE = "config.json"
-SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", "test_win_rate",
-                 "movement_share", "ally_spread")
+SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "test_win_rate", "movement_share",
+                 "ally_spread")
 
 
 def seed_file(i: int) -> str:
@@ -268,7 +255,7 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
             from qmix_rl.pretrain import TrainingDiverged
 
             raise TrainingDiverged(f"a seed's QMIX loss became {loss.tolist()}; nothing was "
-                                   f"kept. Try a lower --learning-rate or --weights.")
+                                   f"kept. Try a lower --learning-rate or --weight.")
         on_progress(SeedsProgress(done * per_update, trainer.num_updates * per_update,
                                   done * per_update / max(time.perf_counter() - start, 1e-9),
                                   float(np.mean(loss))))
@@ -278,10 +265,10 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
         seed_params = jax.tree.map(lambda x, i=i: x[i], states.params)
         save_policy(out / seed_file(i), seed_params, team_env.spec, cfg.train.network,
                     cfg.train.to_dict(), extra={
-                        "behaviour_target": list(target), "behaviour_weights": list(cfg.weights),
+                        "behaviour_target": target, "behaviour_weight": cfg.weight,
                         "init_policy": cfg.init_policy, "test_win_rate": float(won[i])})
-        rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target[0],
-                         target_ally_spread=target[1], test_win_rate=round(float(won[i]), 4),
+        rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target,
+                         test_win_rate=round(float(won[i]), 4),
                          movement_share=round(float(desc[i, 0]), 4),
                          ally_spread=round(float(desc[i, 1]), 4)))
     atomic_write_csv(out / SEEDS_FILE, SEEDS_COLUMNS, rows)  # last: marks the run complete
