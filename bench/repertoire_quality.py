@@ -7,12 +7,14 @@ envs (the clock stops meanwhile) and prints: strong cells (re-evaluated win rate
 the movement-share columns and spread rows they span, their distinct tag sets, coverage and
 QD score. Compare approaches back to back on the same machine, at the same budget.
 
-Approaches:
-  thesis   the thesis' MAP-Elites: 3 PG + 2 Iso+LineDD offspring, seeded with builtin:2s3z
-  seeds    `qd seeds` (four behaviour-shaped copies of builtin:2s3z, --seed-steps each),
-           then the same MAP-Elites seeded with them and builtin:2s3z
+An approach is its seed policies (`--seed-policy`, repeatable; default builtin:2s3z), the
+offspring mix (`--batch-size`, `--pg-offspring`), and optionally `--train-seeds STEPS`: a
+`qd seeds` run from builtin:2s3z inside the budget, its seeds added to the others. The
+thesis' MAP-Elites is the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
 
-    uv run python bench/repertoire_quality.py --approach seeds --budget-s 480
+    uv run python bench/repertoire_quality.py --budget-s 240
+    uv run python bench/repertoire_quality.py --budget-s 240 --seed-policy builtin:2s3z_seeds \
+        --seed-policy builtin:2s3z
 """
 
 from __future__ import annotations
@@ -47,11 +49,12 @@ def as_repertoire(qdax_repertoire, spec, network) -> Repertoire:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--approach", choices=("thesis", "seeds"), required=True)
-    ap.add_argument("--budget-s", type=float, default=480.0)
+    ap.add_argument("--seed-policy", action="append", default=None)
+    ap.add_argument("--train-seeds", type=float, default=0,
+                    help="env steps per seed of a qd seeds run inside the budget (0: none)")
+    ap.add_argument("--budget-s", type=float, default=240.0)
     ap.add_argument("--checkpoints", type=int, default=3)
     ap.add_argument("--reeval-envs", type=int, default=512)
-    ap.add_argument("--seed-steps", type=float, default=2e5, help="env steps per shaped seed")
     ap.add_argument("--batch-size", type=int, default=5)
     ap.add_argument("--pg-offspring", type=int, default=3)
     ap.add_argument("--random-init", type=int, default=5)
@@ -60,10 +63,10 @@ def main() -> None:
 
     start = time.perf_counter()
     paused = 0.0  # re-evaluation time, not charged to the approach
-    refs = ["builtin:2s3z"]
-    if args.approach == "seeds":
+    refs = args.seed_policy or ["builtin:2s3z"]
+    if args.train_seeds:
         out = tempfile.mkdtemp(prefix="bench-seeds-")
-        cfg = SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=int(args.seed_steps),
+        cfg = SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=int(args.train_seeds),
                                         seed=args.seed))
         rows = run_seeds(cfg, out)
         print(f"seeds trained in {time.perf_counter() - start:.0f} s:", flush=True)
@@ -86,8 +89,9 @@ def main() -> None:
     release_free_memory()
     thresholds = TagThresholds()
     reeval = ReevaluationConfig(num_envs=args.reeval_envs)
-    print(f"approach {args.approach}: {len(seeds)} seed policies, batch {args.batch_size} "
-          f"({args.pg_offspring} PG), budget {args.budget_s:.0f} s", flush=True)
+    print(f"seeds {refs} ({len(seeds)} policies), batch {args.batch_size} "
+          f"({args.pg_offspring} PG), random init {args.random_init}, budget "
+          f"{args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs", flush=True)
     print("elapsed_s,iterations,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
     iteration, marks = 0, [args.budget_s * (i + 1) / args.checkpoints
                            for i in range(args.checkpoints)]

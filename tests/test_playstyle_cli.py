@@ -119,8 +119,16 @@ test_every = 0.5
 gradient_steps = 1
 buffer_size = 64
 
+[seeds]
+init_policy = "pretrain"
+target = [0.1, 0.9]
+total_steps = 512
+num_envs = 4
+buffer_size = 16
+test_envs = 8
+
 [evolve]
-seed_policy = ["pretrain"]
+seed_policy = ["pretrain", "seeds"]
 total_steps = 3200
 num_envs = 2
 batch_size = 4
@@ -133,7 +141,7 @@ checkpoint_every = 2
 chunk_iterations = 2
 
 [reevaluate]
-threshold = -100.0
+all_cells = true
 num_envs = 16
 
 [render]
@@ -156,18 +164,27 @@ def pipeline(tmp_path_factory):
 
 
 def test_run_pipeline_end_to_end(pipeline):
-    """pretrain -> evolve seeded with it -> reevaluate -> render -> report, as `qd run` does
-    for the demo."""
+    """pretrain -> seeds from it -> evolve seeded with both -> reevaluate every cell ->
+    render -> report."""
     preset, out, result = pipeline
     assert result.exit_code == 0, result.output
     assert (out / "pretrain" / "policy.safetensors").is_file()
+    assert len(list((out / "seeds").glob("seed_*.safetensors"))) == 2
+    seeds_config = json.loads((out / "seeds" / "config.json").read_text())
+    assert seeds_config["init_policy"] == str(out / "pretrain" / "policy.safetensors")
     config = json.loads((out / "evolve" / "config.json").read_text())
-    assert config["seed_policies"] == [str(out / "pretrain" / "policy.safetensors")]
+    assert config["seed_policies"] == [str(out / "pretrain" / "policy.safetensors"),
+                                       str(out / "seeds")]
     table = pd.read_csv(out / "evolve" / "reevaluation.csv", keep_default_na=False)
-    assert len(table) >= 1 and (table["episodes"] == 16).all()
+    from qd_core.repertoire import load_repertoire
+
+    assert sorted(table["cell"]) == sorted(load_repertoire(out / "evolve").cells())
+    assert (table["episodes"] == 16).all()
+    assert "strong cells (win rate >= 80%)" in " ".join(result.output.split())
     assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64") >= 3  # heat map, curves, seed learning curve
+    # fitness and win-rate heat maps, curves, the seed's learning curve
+    assert page.count("data:image/png;base64") >= 4
     assert "data:image/gif;base64" in page
     assert "focus_min_share = 0.6" in (out / "tags.toml").read_text()
     again = invoke("run", "--preset", preset, "--out", out)
@@ -207,7 +224,7 @@ def test_an_interrupted_pipeline_resumes_to_the_uninterrupted_result(
 
     resumed = invoke("run", "--resume", out)
     assert resumed.exit_code == 0, resumed.output
-    assert "this stage complete, kept" in resumed.output  # pretrain
+    assert resumed.output.count("this stage complete, kept") == 2  # pretrain, seeds
     assert "this stage resumes from its last checkpoint" in resumed.output  # evolve
     want, got = (load_file(str(d / "evolve" / "repertoire.safetensors")) for d in (reference, out))
     assert want.keys() == got.keys()

@@ -39,6 +39,11 @@ def test_seeds_write_one_policy_per_target_that_evolve_reads(tiny_run, tmp_path)
     assert "qd evolve --seed-policy" in " ".join(result.output.split())
     again = invoke(*args)
     assert again.exit_code == 2 and "--overwrite" in again.output
+    # Same seed and options, same seeds, bit for bit.
+    twin = tmp_path / "twin"
+    assert invoke(*args[:-1], twin).exit_code == 0
+    for name in ("seed_0.safetensors", "seed_1.safetensors", "seeds.csv"):
+        assert (twin / name).read_bytes() == (out / name).read_bytes()
 
 
 def test_a_directory_without_policies_is_a_clean_seed_error(tmp_path):
@@ -60,3 +65,25 @@ def test_bad_seeds_options_fail_cleanly(args, message, tmp_path):
     assert result.exit_code == 2, result.output
     assert message in " ".join(result.output.split())
     assert not (tmp_path / "o").exists()
+
+
+def test_the_bundled_seeds_load_as_a_directory_of_the_bundled_size():
+    params, network = load_seed_policies(["builtin:2s3z_seeds"], "2s3z")
+    builtin = load_policy_checkpoint("builtin:2s3z")
+    assert len(params) == 4 and network == builtin.network
+    table = pd.read_csv(
+        load_policy_checkpoint("builtin:2s3z").path.parent / "2s3z_seeds" / "seeds.csv")
+    assert table["movement_share"].is_monotonic_increasing  # ordered by target, as made
+    with pytest.raises(CheckpointError, match="builtin:2s3z_seeds"):
+        load_policy_checkpoint("builtin:nothing")  # the error lists what is bundled
+
+
+def test_a_seeds_directory_lists_its_seeds_in_index_order(tmp_path):
+    from qmix_rl.checkpoint import policy_files
+
+    for i in (10, 2, 0, 1):
+        (tmp_path / f"seed_{i}.safetensors").write_bytes(b"")
+    assert [p.name for p in policy_files(tmp_path)] == [
+        "seed_0.safetensors", "seed_1.safetensors", "seed_2.safetensors", "seed_10.safetensors"]
+    (tmp_path / "policy.safetensors").write_bytes(b"")  # a pretrain run: its one policy
+    assert [p.name for p in policy_files(tmp_path)] == ["policy.safetensors"]

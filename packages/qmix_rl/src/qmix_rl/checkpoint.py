@@ -174,13 +174,18 @@ class PolicyCheckpoint:
 
 
 def resolve_policy_path(ref: str | Path) -> Path:
-    """A checkpoint path, or `builtin:<scenario>` for a policy shipped with qmix_rl."""
+    """A checkpoint path, or `builtin:<name>` for a policy shipped with qmix_rl (a file, or a
+    directory of seeds such as `builtin:2s3z_seeds`)."""
     ref = str(ref)
     if ref.startswith(BUILTIN_PREFIX):
         name = ref[len(BUILTIN_PREFIX):]
         path = BUILTIN_DIR / f"{name}.safetensors"
+        if not path.exists() and name and (BUILTIN_DIR / name).is_dir():
+            return BUILTIN_DIR / name
         if not path.exists():
-            have = sorted(p.stem for p in BUILTIN_DIR.glob("*.safetensors"))
+            have = sorted([p.stem for p in BUILTIN_DIR.glob("*.safetensors")]
+                          + [p.name for p in BUILTIN_DIR.iterdir()
+                             if p.is_dir() and not p.name.startswith("__")])
             raise CheckpointError(
                 f"no bundled policy {ref!r}; bundled policies: "
                 f"{', '.join(BUILTIN_PREFIX + h for h in have) or 'none'}"
