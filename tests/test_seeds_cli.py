@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import jax
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -39,11 +41,16 @@ def test_seeds_write_one_policy_per_target_that_evolve_reads(tiny_run, tmp_path)
     assert "qd evolve --seed-policy" in " ".join(result.output.split())
     again = invoke(*args)
     assert again.exit_code == 2 and "--overwrite" in again.output
-    # Same seed and options, same seeds, bit for bit.
+    # Same seed and options, same seeds, bit for bit (tensors and metadata; safetensors may
+    # order a header's metadata keys differently from one write to the next).
     twin = tmp_path / "twin"
     assert invoke(*args[:-1], twin).exit_code == 0
-    for name in ("seed_0.safetensors", "seed_1.safetensors", "seeds.csv"):
-        assert (twin / name).read_bytes() == (out / name).read_bytes()
+    assert (twin / "seeds.csv").read_text() == (out / "seeds.csv").read_text()
+    for name in ("seed_0.safetensors", "seed_1.safetensors"):
+        a, b = (load_policy_checkpoint(d / name) for d in (out, twin))
+        assert (a.config, a.extra) == (b.config, b.extra)
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
 
 
 def test_a_directory_without_policies_is_a_clean_seed_error(tmp_path):
@@ -55,7 +62,7 @@ def test_a_directory_without_policies_is_a_clean_seed_error(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--target", "1.5"], "a target is a movement share in [0, 1], got 1.5"),
-    (["--target", "fast"], "'fast' is not a valid float"),
+    (["--target", "fast"], "Invalid value for '--target'"),
     (["--init-policy", "nowhere.safetensors"], "does not exist"),
     (["--weight", "0"], "the shaping weight must be positive"),
     (["--total-steps", "10"], "less than one rollout"),

@@ -25,7 +25,7 @@ def seeds(
     weight: float = typer.Option(
         _SEEDS.weight, help="Per-step shaping weight: reward - weight x |movement share - "
                             "target|."),
-    total_steps: str = typer.Option(f"{_TRAIN.total_steps:.0e}".replace("+0", ""),
+    total_steps: str = typer.Option(f"{_TRAIN.total_steps:g}".replace("e+0", "e"),
                                     help="Env steps per seed."),
     num_envs: int = typer.Option(_TRAIN.num_envs, help="Training envs per seed."),
     gradient_steps: int = typer.Option(_TRAIN.gradient_steps, help="Gradient steps per update."),
@@ -41,7 +41,7 @@ def seeds(
     """Train copies of a strong team toward different movement shares, all at once: seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
     directory to `qd evolve --seed-policy` to start MAP-Elites from all of them.
 
-    Example: qd seeds --init-policy builtin:2s3z --total-steps 2e5 --out runs/seeds
+    Example: qd seeds --init-policy builtin:2s3z --target 0.05 --target 0.7 --out runs/seeds
     """
     from dataclasses import replace
 

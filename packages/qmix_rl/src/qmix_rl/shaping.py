@@ -7,9 +7,9 @@ target, measured per step as the movement-share descriptor measures a whole epis
 
     bonus = -weight * |movement / (movement + attack) actions of the alive allies - target|
 
-(A second term toward a target ally spread, weights 0.05 to 0.25, was tried from the bundled
-2s3z policy: over 2e5 steps it lowered the win rate without moving the spread, so the
-shaping stays on the axis it does move.)
+There is no term toward a target ally spread: from the bundled 2s3z policy, such a term
+(weights 0.05 to 0.25, 2e5 steps) lowered the win rate without moving the spread
+(docs/repertoire.md).
 
 Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
 judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
@@ -41,9 +41,10 @@ DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
 def seed_pretrain_defaults() -> PretrainConfig:
     """Training settings of a seed: the CPU-sized recipe of the bundled policy, a small
-    replay (one per seed) and little exploration, since every seed starts strong."""
+    replay (one per seed) and little exploration, since every seed starts strong. 1.5e6
+    steps per seed made `builtin:2s3z_seeds`; at 2e5 the seeds move too little to help."""
     return PretrainConfig(
-        total_steps=200_000, num_envs=16, gradient_steps=2, learning_rate=3e-4,
+        total_steps=1_500_000, num_envs=16, gradient_steps=2, learning_rate=3e-4,
         buffer_size=500, learning_starts=2_048, eps_start=0.2, eps_finish=0.05,
         eps_decay=0.5, test_envs=128, train_matmul_dtype="float32",
     )
