@@ -3,8 +3,8 @@ compilation included, and warm; and JaxMARL's stock SMAXVisualizer on the same e
 
 The episode is the bundled seed policy's (`builtin:2s3z`) greedy episode for `--seed`; its
 length depends on the policy (65 env steps for the bundled policy at seed 0), so the
-speed-ups compare seconds per env step. The stock visualiser needs ~9 s per env step on a 2-core CPU,
-so it is timed on the first `--stock-steps` env steps (after one untimed warm-up step
+speed-ups compare seconds per env step. The stock visualiser needs ~9 s per env step on a
+2-core CPU, so it is timed on the first `--stock-steps` env steps (after one untimed warm-up step
 that compiles what it uses) and extrapolated to a 100-step episode (SMAX's limit).
 
     uv run python bench/render_speed.py [--stock-steps 3] [--size 480]

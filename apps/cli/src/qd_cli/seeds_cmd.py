@@ -38,7 +38,8 @@ def seeds(
     out: Path = typer.Option(Path("runs/seeds"), help="Directory to write."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
 ) -> None:
-    """Train copies of a strong team toward different movement shares, all at once: seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
+    """Train copies of a strong team toward different movement shares, all at once:
+    seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
     directory to `qd evolve --seed-policy` to start MAP-Elites from all of them.
 
     Example: qd seeds --init-policy builtin:2s3z --target 0.05 --target 0.7 --out runs/seeds
@@ -67,7 +68,8 @@ def seeds(
         raise CliError(f"bad option: {e}") from None
     out = prepare_out_dir(out, overwrite)
     k = len(cfg.targets)
-    console.print(f"training {k} seeds from {init_policy} for {train.num_updates * train.steps_per_update:,} "
+    steps = train.num_updates * train.steps_per_update
+    console.print(f"training {k} seeds from {init_policy} for {steps:,} "
                   f"env steps each (all at once), shaping weight {weight:g}; writing to {out}")
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
@@ -91,9 +93,9 @@ def seeds(
         except KeyboardInterrupt:
             bar.stop()
             gone = discard_unstarted_run(out, (SEEDS_CONFIG_FILE,))
+            kept = f"nothing kept, {out} removed" if gone else "nothing kept"
             console.print(f"[yellow]interrupted[/]: seeds are written only when all are "
-                          f"trained; {'nothing kept, ' + str(out) + ' removed' if gone else 'nothing kept'}"
-                          f"; run the same command again")
+                          f"trained; {kept}; run the same command again")
             raise typer.Exit(code=130) from None
     import jax.numpy as jnp
 

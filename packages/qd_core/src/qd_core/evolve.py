@@ -92,7 +92,7 @@ class EvolveConfig:
         self.network.validate()
 
     def resolved(self) -> "EvolveConfig":
-        """This config with "auto" settings replaced by what they mean on this machine."""
+        """This config with "auto" settings replaced by what they mean on the machine running it."""
         dtype = resolve_matmul_dtype(self.emitter.train_matmul_dtype, self.network.hidden_size)
         return replace(self, emitter=replace(self.emitter, train_matmul_dtype=dtype))
 

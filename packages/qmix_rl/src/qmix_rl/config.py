@@ -6,8 +6,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 
-# "auto": bfloat16 where this machine multiplies it natively and the network is large enough
-# for it to pay, float32 elsewhere (precision.resolve_matmul_dtype).
+# "auto": bfloat16 where the machine running it multiplies it natively and the network is
+# large enough for it to pay, float32 elsewhere (precision.resolve_matmul_dtype).
 MATMUL_DTYPES = ("auto", "float32", "bfloat16")
 
 
@@ -115,7 +115,7 @@ class PretrainConfig:
         self.network.validate()
 
     def resolved(self) -> "PretrainConfig":
-        """This config with "auto" settings replaced by what they mean on this machine."""
+        """This config with "auto" settings replaced by what they mean on the machine running it."""
         from qmix_rl.precision import resolve_matmul_dtype
 
         return replace(self, train_matmul_dtype=resolve_matmul_dtype(

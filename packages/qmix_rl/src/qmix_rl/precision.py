@@ -38,10 +38,10 @@ def cpu_flags() -> set[str]:
 
 def resolve_matmul_dtype(name: str, hidden_size: int, *, backend: str | None = None,
                          flags: set[str] | None = None) -> str:
-    """The training matmul dtype that `name` means on this machine: "float32" and "bfloat16"
-    stay as they are; "auto" is "bfloat16" where that is measured to pay (JAX on a CPU with
-    native bfloat16 products, hidden size at least AUTO_BFLOAT16_MIN_HIDDEN) and "float32"
-    elsewhere, GPUs included (untested there in bfloat16, and XLA's float32 products on
+    """The training matmul dtype that `name` means on the machine running it: "float32" and
+    "bfloat16" stay as they are; "auto" is "bfloat16" where that is measured to pay (JAX on a
+    CPU with native bfloat16 products, hidden size at least AUTO_BFLOAT16_MIN_HIDDEN) and
+    "float32" elsewhere, GPUs included (untested there in bfloat16, and XLA's float32 products on
     recent GPUs already use their reduced-precision units)."""
     if name != "auto":
         return name
