@@ -8,7 +8,8 @@ the movement-share columns and spread rows they span, their distinct tag sets, c
 QD score. Compare approaches back to back on the same machine, at the same budget.
 
 An approach is its seed policies (`--seed-policy`, repeatable; default builtin:2s3z), the
-offspring mix (`--batch-size`, `--pg-offspring`), and optionally `--train-seeds STEPS`: a
+offspring mix (`--batch-size`, `--pg-offspring`), the scoring envs per offspring
+(`--num-envs`), and optionally `--train-seeds STEPS`: a
 `qd seeds` run from builtin:2s3z inside the budget, its seeds added to the others. The
 thesis' MAP-Elites is the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
 
@@ -58,6 +59,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=5)
     ap.add_argument("--pg-offspring", type=int, default=3)
     ap.add_argument("--random-init", type=int, default=5)
+    ap.add_argument("--num-envs", type=int, default=16, help="scoring envs per offspring")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -77,7 +79,8 @@ def main() -> None:
         refs = [out, *refs]
     seeds, network = load_seed_policies(refs, "2s3z")
     cfg = EvolveConfig(
-        total_steps=10**12, random_init=args.random_init, seed=args.seed, chunk_iterations=5,
+        total_steps=10**12, num_envs=args.num_envs, random_init=args.random_init,
+        seed=args.seed, chunk_iterations=5,
         network=network, emitter=EmitterConfig(
             pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring))
     ev = make_evolution(cfg)
@@ -89,7 +92,8 @@ def main() -> None:
     release_free_memory()
     thresholds = TagThresholds()
     reeval = ReevaluationConfig(num_envs=args.reeval_envs)
-    print(f"seeds {refs} ({len(seeds)} policies), batch {args.batch_size} "
+    print(f"seeds {refs} ({len(seeds)} policies), {args.num_envs} scoring envs, batch "
+          f"{args.batch_size} "
           f"({args.pg_offspring} PG), random init {args.random_init}, budget "
           f"{args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs", flush=True)
     print("elapsed_s,iterations,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
