@@ -1,9 +1,10 @@
 """The run report: one self-contained HTML page (images and GIFs inlined as data URIs), so it
 can be mailed or archived as a single file. It is what a designer opens first.
 
-Sections: the run's config and final metrics, the fitness heat map, the metric curves, the
-learning curve of each seed policy that has one, the strong cells (summary line and
-re-evaluated win-rate heat map), the re-evaluation table with tags, and the GIFs. A missing part says which command makes it instead of failing the page.
+Sections: the run's final metrics, the strong cells (summary line and re-evaluated win-rate
+heat map), the fitness heat map, the metric curves, the learning curve of each seed policy
+that has one, the re-evaluation table with tags, the GIFs, and the config. A missing part
+says which command makes it instead of failing the page.
 """
 
 from __future__ import annotations
@@ -166,6 +167,8 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
         f"<p>Scenario <b>{html.escape(str(evolve.get('scenario', '?')))}</b>; seed policies: "
         f"{html.escape(', '.join(seeds) or 'none')}.</p>",
         _metrics_summary(run_dir),
+        "<h2>Strong cells: the re-evaluated win rate over the grid</h2>",
+        _repertoire_quality(run_dir),
         "<h2>Fitness over the grid</h2>",
         "<p>x: movement share, y: ally spread; cell index = column + 10 x row.</p>",
         _image(run_dir / "heatmap.png", "heat map") if (run_dir / "heatmap.png").is_file()
@@ -178,9 +181,7 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
     curves = seed_learning_curves(run_dir, seeds)
     parts += [f"<h3>{html.escape(ref)}</h3>{_image(p, ref)}" for ref, p in curves] or [
         "<p>No seed policy with a learning curve.</p>"]
-    parts += ["<h2>Strong cells: the re-evaluated win rate over the grid</h2>",
-              _repertoire_quality(run_dir),
-              "<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
+    parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
               "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),
               "<h2>Config</h2>", f"<pre>{html.escape(json.dumps(config, indent=2))}</pre>",
               "</body></html>"]
