@@ -8,7 +8,7 @@ is reported separately and excluded from the rates. The process follows `qd evol
 
 Gradient steps pack the minibatch's episodes (qmix_rl.packing), so their cost follows episode
 lengths: random teams' episodes are short. `--replay-from RUN_DIR` fills the buffer with the
-episodes of an earlier run's `run_state.safetensors` (any network size) for a realistic mix.
+episodes of another run's `run_state.safetensors` (any network size) for a realistic mix.
 
     uv run python bench/evolve_throughput.py [--hidden-size 64] [--iterations 5]
         [--replay-from runs/demo/evolve] [--no-packing] [--matmul-dtype bfloat16]

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# The thesis pretraining on a GPU machine in one call: the thesis configuration of `qd pretrain`
-# (2s3z, hidden 256, 16 envs, 8 gradient steps, tests of 512 envs every 5 %) for up to
-# TOTAL_STEPS env steps, stopped with Ctrl-C's signal after BUDGET_S seconds so that the
-# last good policy and the learning curve so far come back under $OUT.
+# The thesis pretraining on a GPU machine in one command: the thesis configuration of
+# `qd pretrain` (2s3z, hidden 256, 16 envs, 8 gradient steps, tests of 512 envs every 5 %)
+# for up to TOTAL_STEPS env steps, stopped with Ctrl-C's signal after BUDGET_S seconds, so
+# that the last good policy and the learning curve so far are kept in the folder $OUT.
 #
-# On a connected machine, first: bash bench/device/wheels.sh   (fills the git-ignored .whl/)
-# Then the device tool's run, with carry [".whl"] and timeout_s 600 (install ~0.5 min, bench
-# ~1.5 min, BUDGET_S, copying; a 10-minute call leaves room for the defaults):
-#     bash bench/device/thesis_pretrain.sh
+# On a machine with network access, first: bash bench/device/wheels.sh (fills the
+# git-ignored .whl/). Copy the repository with .whl/ to the GPU machine and run there
+# (install ~0.5 min, throughput bench ~1.5 min, then BUDGET_S):
+#     OUT=/tmp/out bash bench/device/thesis_pretrain.sh
 # Knobs (environment): TOTAL_STEPS (1e7), BUDGET_S (360), SEED (0), EXTRA (more qd pretrain
 # options) and BENCH_ARGS (the throughput bench's, "--updates 5"). A dry run on a CPU:
 #     OUT=/tmp/o BUDGET_S=120 TOTAL_STEPS=2e4 EXTRA="--hidden-size 32 --test-envs 32" \
@@ -15,10 +15,10 @@
 #
 # $OUT receives: throughput.txt (bench/pretrain_throughput.py: env steps/s and memory of the
 # loop, compilation excluded), pretrain.log, and the run's learning_curve.csv/.png,
-# config.json and policy.safetensors (the device tool brings back at most 8 files).
+# config.json and policy.safetensors.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-: "${OUT:?OUT must name the folder whose files come back}"
+: "${OUT:?OUT must name the folder to write the results into}"
 TOTAL_STEPS=${TOTAL_STEPS:-1e7}
 BUDGET_S=${BUDGET_S:-360}
 SEED=${SEED:-0}

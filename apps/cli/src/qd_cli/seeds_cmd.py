@@ -68,8 +68,8 @@ def seeds(
         raise CliError(f"bad option: {e}") from None
     out = prepare_out_dir(out, overwrite)
     k = len(cfg.targets)
-    steps = train.num_updates * train.steps_per_update
-    console.print(f"training {k} seeds from {init_policy} for {steps:,} "
+    per_seed = train.num_updates * train.steps_per_update
+    console.print(f"training {k} seeds from {init_policy} for {per_seed:,} "
                   f"env steps each (all at once), shaping weight {weight:g}; writing to {out}")
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
@@ -77,7 +77,7 @@ def seeds(
         TextColumn("{task.fields[rate]:,.0f} steps/s"), TimeElapsedColumn(), TimeRemainingColumn(),
     )
     with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task("seeds", total=train.num_updates * train.steps_per_update * k, rate=0.0)
+        task = bar.add_task("seeds", total=per_seed * k, rate=0.0)
 
         def on_progress(p):
             bar.update(task, completed=p.env_steps, rate=p.steps_per_second)

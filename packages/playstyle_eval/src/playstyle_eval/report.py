@@ -131,8 +131,8 @@ def _repertoire_quality(run_dir: Path) -> str:
             f'<img src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}" '
             f'alt="win-rate heat map">'
             "<p>Grey cells are empty or were not re-evaluated; "
-            f"<code>qd reevaluate {html.escape(str(run_dir))} --all-cells</code> covers every filled "
-            "cell.</p>")
+            f"<code>qd reevaluate {html.escape(str(run_dir))} --all-cells</code> covers every "
+            "filled cell.</p>")
 
 
 def _gifs(run_dir: Path, gif_dir: Path) -> str:

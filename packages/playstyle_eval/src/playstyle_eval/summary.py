@@ -8,7 +8,6 @@ compared as sets of tag names, so "Focus fire 92%" and "Focus fire 81%" are one 
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,16 +67,10 @@ def summarize_repertoire(table: pd.DataFrame, min_episode_share: float = 0.5,
 
 def win_rate_heatmap_png(table: pd.DataFrame, title: str) -> bytes:
     """The re-evaluated win rate per cell as a PNG; cells not re-evaluated stay grey."""
-    from qd_core.plots import grid_figure
+    from qd_core.plots import figure_png, grid_figure
 
     values = np.full(GRID_SHAPE[0] * GRID_SHAPE[1], np.nan)
     for r in table.to_dict("records"):
         values[int(r["cell"])] = 100 * float(r["win_rate"])
-    fig = grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
-                      colorbar_label="re-evaluated win rate (%)", dark_below=70.0)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return buf.getvalue()
+    return figure_png(grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
+                                  colorbar_label="re-evaluated win rate (%)", dark_below=70.0))

@@ -20,12 +20,17 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> None:
+def figure_png(fig) -> bytes:
+    """A figure as PNG bytes; the figure is closed."""
     plt = _pyplot()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def _save(fig, path: Path) -> None:
+    atomic_write_bytes(path, figure_png(fig))
 
 
 def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_format: str,

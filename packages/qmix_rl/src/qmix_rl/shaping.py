@@ -19,16 +19,24 @@ optimiser, and starts from the same `init_policy`.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from qmix_rl.checkpoint import (
+    atomic_write_csv, atomic_write_text, load_policy_checkpoint, save_policy,
+)
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.pretrain import TrainingDiverged
 from qmix_rl.rollout import (
     FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, behaviour_descriptors, greedy_rollout,
 )
@@ -75,16 +83,6 @@ class SeedsConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SeedsConfig":
-        d = dict(d)
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown seeds settings: {sorted(unknown)}")
-        if "train" in d:
-            d["train"] = PretrainConfig.from_dict(d["train"])
-        return cls(**d)
 
 
 class ShapedState(NamedTuple):
@@ -216,17 +214,6 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     exist) seed_<i>.safetensors, seeds.csv (target, test win rate and descriptors of each
     seed on `train.test_envs` plain envs) and config.json. Nothing but config.json exists
     before training ends; every file is written atomically. Returns the seeds.csv rows."""
-    import json
-    import time
-    from dataclasses import replace
-    from pathlib import Path
-
-    import numpy as np
-
-    from qmix_rl.checkpoint import (
-        atomic_write_csv, atomic_write_text, load_policy_checkpoint, save_policy,
-    )
-
     out = Path(out)
     base = load_policy_checkpoint(cfg.init_policy)
     cfg = replace(cfg, train=replace(cfg.train, scenario=base.spec.scenario,
@@ -253,8 +240,6 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
         done += n
         loss = np.asarray(loss)
         if not np.all(np.isfinite(loss)):
-            from qmix_rl.pretrain import TrainingDiverged
-
             raise TrainingDiverged(f"a seed's QMIX loss became {loss.tolist()}; nothing was "
                                    f"kept. Try a lower --learning-rate or --weight.")
         on_progress(SeedsProgress(done * per_update, trainer.num_updates * per_update,
