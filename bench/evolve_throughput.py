@@ -26,8 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors import safe_open
 
-from qd_core.emitters import EmitterConfig, QmixPGEmitter
-from qd_core.evolve import EvolveConfig, compile_chunks, initial_population, make_evolution
+from qd_core.config import EmitterConfig, EvolveConfig
+from qd_core.emitters import QmixPGEmitter
+from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.repertoire import RUN_STATE_FILE
 from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory

@@ -31,12 +31,13 @@ import numpy as np
 from playstyle_eval.reevaluate import ReevaluationConfig, reevaluate
 from playstyle_eval.summary import summarize_repertoire
 from playstyle_eval.tags import TagThresholds
-from qd_core.emitters import EmitterConfig
-from qd_core.evolve import EvolveConfig, compile_chunks, initial_population, make_evolution
+from qd_core.config import EmitterConfig, EvolveConfig
+from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.repertoire import Repertoire
 from qd_core.run import load_seed_policies
 from qmix_rl.memory import release_free_memory
-from qmix_rl.shaping import SeedsConfig, run_seeds, seed_pretrain_defaults
+from qmix_rl.config import SeedsConfig, seed_pretrain_defaults
+from qmix_rl.shaping import run_seeds
 
 
 def as_repertoire(qdax_repertoire, spec, network) -> Repertoire:

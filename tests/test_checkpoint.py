@@ -50,6 +50,40 @@ def test_damaged_file_is_a_clear_error(saved, tmp_path, damage):
         load_policy_checkpoint(bad)
 
 
+def _flip(path, at, out):
+    raw = bytearray(path.read_bytes())
+    raw[at] ^= 0x01
+    out.write_bytes(bytes(raw))
+    return out
+
+
+def test_a_flipped_bit_in_the_weights_or_metadata_is_refused(tmp_path):
+    """A bundled policy with one bit changed anywhere fails its checksum instead of loading."""
+    from qmix_rl.checkpoint import resolve_policy_path
+
+    good = resolve_policy_path("builtin:2s3z")
+    raw = good.read_bytes()
+    header_end = 8 + int.from_bytes(raw[:8], "little")
+    in_weights = _flip(good, (header_end + len(raw)) // 2, tmp_path / "w.safetensors")
+    digit = raw.index(b'hidden_size\\": ', 0, header_end) + len(b'hidden_size\\": ')
+    in_config = _flip(good, digit, tmp_path / "m.safetensors")  # 64 -> 74: still valid JSON
+    for bad in (in_weights, in_config):
+        with pytest.raises(CheckpointError, match="do not match the checksum"):
+            load_policy_checkpoint(bad)
+    assert load_policy_checkpoint(good).spec.scenario == "2s3z"
+
+
+def test_a_file_without_a_checksum_is_refused(saved, tmp_path):
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    with safe_open(str(saved), framework="numpy") as f:
+        meta = {k: v for k, v in f.metadata().items() if k != "sha256"}
+    save_file(load_file(saved), tmp_path / "plain.safetensors", metadata=meta)
+    with pytest.raises(CheckpointError, match="carries no checksum"):
+        load_policy_checkpoint(tmp_path / "plain.safetensors")
+
+
 def test_missing_file_and_unknown_builtin_are_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_policy_checkpoint(tmp_path / "nope.safetensors")
@@ -98,7 +132,7 @@ def test_streamed_safetensors_read_back_with_the_safetensors_package(tmp_path):
     from safetensors import safe_open
     from safetensors.numpy import load_file
 
-    from qmix_rl.checkpoint import write_safetensors
+    from qmix_rl.fileio import write_safetensors
 
     rng = np.random.default_rng(0)
     tensors = {
@@ -118,4 +152,5 @@ def test_streamed_safetensors_read_back_with_the_safetensors_package(tmp_path):
         assert back[k].dtype == v.dtype and back[k].shape == v.shape
         assert back[k].tobytes() == v.copy(order="C").tobytes()
     with safe_open(str(path), framework="numpy") as f:
-        assert f.metadata() == {"info": "{\"a\": 1}"}
+        meta = f.metadata()
+    assert meta.keys() == {"info", "sha256"} and meta["info"] == "{\"a\": 1}"

@@ -149,3 +149,16 @@ def test_export_elite_of_a_missing_run_is_a_clean_error(tmp_path):
     result = runner.invoke(app, ["export-elite", str(tmp_path), "--out", str(tmp_path / "e.st")])
     assert result.exit_code == 2
     assert "does not exist" in result.output and "Traceback" not in result.output
+
+
+def test_evolve_refuses_a_seed_policy_with_a_flipped_byte(tmp_path):
+    from qmix_rl.checkpoint import resolve_policy_path
+
+    raw = bytearray(resolve_policy_path("builtin:2s3z").read_bytes())
+    raw[len(raw) // 2] ^= 0x10  # the middle of the weights
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(bytes(raw))
+    result = runner.invoke(app, ["evolve", "--seed-policy", str(bad), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, result.output
+    assert "do not match the checksum" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "o").exists()

@@ -16,8 +16,9 @@ import pytest
 from safetensors.numpy import load_file
 
 from conftest import TINY_NET
-from qd_core.emitters import EmitterConfig, QmixPGEmitter, ga_variation
-from qd_core.evolve import EvolveConfig, initial_population, make_evolution
+from qd_core.config import EmitterConfig, EvolveConfig
+from qd_core.emitters import QmixPGEmitter, ga_variation
+from qd_core.evolve import initial_population, make_evolution
 from qd_core.grid import cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
@@ -197,6 +198,25 @@ def test_resuming_a_complete_run_changes_nothing(uninterrupted, tmp_path):
     again = run_evolution(CFG, out, resume=True)
     assert again["iteration"] == summary["iteration"]
     assert (out / "repertoire.safetensors").read_bytes() == before
+
+
+def test_a_damaged_run_state_or_repertoire_is_refused(uninterrupted, tmp_path):
+    import shutil
+
+    from qd_core.repertoire import RepertoireError
+
+    out, _ = uninterrupted
+    for name in ("run_state.safetensors", "repertoire.safetensors"):
+        copy = tmp_path / name.split(".")[0]
+        shutil.copytree(out, copy)
+        raw = bytearray((copy / name).read_bytes())
+        raw[len(raw) * 3 // 4] ^= 0x01
+        (copy / name).write_bytes(bytes(raw))
+        with pytest.raises(RepertoireError, match="do not match the checksum"):
+            if name.startswith("run_state"):
+                run_evolution(CFG, copy, resume=True)
+            else:
+                load_repertoire(copy)
 
 
 def test_another_seed_gives_another_repertoire(uninterrupted, tmp_path):

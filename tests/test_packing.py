@@ -140,8 +140,7 @@ def test_gradient_steps_pack_when_they_can_and_match_unpacked_training(
 def test_pack_shares_are_checked_and_survive_a_json_round_trip():
     import json
 
-    from qd_core.emitters import EmitterConfig
-    from qd_core.evolve import EvolveConfig
+    from qd_core.config import EmitterConfig, EvolveConfig
 
     cfg = EvolveConfig(emitter=EmitterConfig(pack_shares=(0.5, 0.75)))
     back = EvolveConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))

@@ -8,6 +8,7 @@ import re
 import shutil
 
 import imageio.v3 as iio
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -95,6 +96,13 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     assert meta[77]["caption"] == "cell 77 | fitness 1.000"  # not re-evaluated: no tags
     again = invoke("render", run_dir, "--cells", "32")
     assert again.exit_code == 2 and "--overwrite" in again.output
+    small = run_dir / "compact"
+    assert invoke("render", run_dir, "--cells", "32", "--seed", "3", "--compact",
+                  "--out", str(small)).exit_code == 0
+    plain = run_dir / "gifs" / "cell_32.gif"
+    assert (small / "cell_32.gif").stat().st_size < plain.stat().st_size
+    np.testing.assert_array_equal(iio.imread(small / "cell_32.gif", index=None)[..., :3],
+                                  iio.imread(plain, index=None)[..., :3])
 
     result = invoke("report", run_dir)
     assert result.exit_code == 0, result.output

@@ -53,6 +53,25 @@ def test_cell_index_follows_the_thesis_layout():
     np.testing.assert_array_equal(cell_index(centroids), np.arange(100))
 
 
+def test_cell_index_is_the_cell_the_repertoire_stores_a_team_in():
+    """On cell boundaries too, which ratios of action counts hit exactly (0.5, 0.2...)."""
+    from qdax.core.containers.mapelites_repertoire import MapElitesRepertoire
+
+    boundary = [[0.1, 0.0], [0.5, 0.5], [0.3, 0.2], [0.2, 0.7], [1.0, 1.0], [0.0, 0.0]]
+    descriptors = jnp.concatenate([
+        jnp.array(boundary, jnp.float32),
+        jnp.round(jax.random.uniform(jax.random.PRNGKey(0), (200, 2)) * 20) / 20,
+        jax.random.uniform(jax.random.PRNGKey(1), (200, 2)),
+    ])
+    for d in descriptors:  # one team per repertoire: where did it go?
+        rep = MapElitesRepertoire.init(
+            genotypes=jnp.zeros((1, 1)), fitnesses=jnp.zeros(1), descriptors=d[None],
+            centroids=grid_centroids())
+        stored = int(jnp.argmax(jnp.isfinite(rep.fitnesses.reshape(-1))))
+        assert int(cell_index(d)) == stored, d
+    assert cell_index(descriptors.reshape(2, -1, 2)).shape == (2, descriptors.shape[0] // 2)
+
+
 def test_scoring_a_team_matches_its_rollout(team_env, tiny_nets):
     params = tiny_nets.init(jax.random.PRNGKey(0))
     scores, episodes = jax.jit(lambda p, k: score_team(team_env, tiny_nets, p, k, 4))(

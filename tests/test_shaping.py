@@ -11,8 +11,9 @@ import pytest
 from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
+from qmix_rl.config import SeedsConfig
 from qmix_rl.shaping import (
-    SeedsConfig, ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_movement_share,
+    ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_movement_share,
 )
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from playstyle_eval.tags import (
-    RULES, TagConfigError, TagThresholds, UnitTable, load_tag_thresholds, tags_from_rates,
+    RULES, TagConfigError, TagThresholds, UnitTable, load_tag_thresholds,
     describe_tags,
     EpisodeTrace,
 )
@@ -170,15 +170,6 @@ def test_rules_ignore_steps_after_the_episode_end():
     assert not fires("focus_fire", ep)
 
 
-def test_tags_from_rates_uses_the_episode_share():
-    rates = np.zeros(len(RULES))
-    rates[list(RULES).index("focus_fire")] = 0.6
-    assert tags_from_rates(rates, TH) == ["Focus fire"]
-    assert tags_from_rates(rates, TagThresholds(min_episode_share=0.7)) == []
-    rates[0] = 0.9
-    assert describe_tags(rates, TH) == "Full aggression 90%; Focus fire 60%"
-
-
 def test_threshold_file(tmp_path):
     path = tmp_path / "tags.toml"
     path.write_text("[tags]\nfocus_min_share = 0.9\nflank_min_steps = 3\n")
@@ -208,3 +199,12 @@ def test_retreat_is_the_units_own_movement():
     ep.alive[6:, A + 0] = False
     ep.attack(0, 1, slice(8, 12))
     assert not fires("retreat_reengage", ep)
+
+
+def test_describe_tags_lists_the_tags_above_the_episode_share_most_frequent_first():
+    rates = np.zeros(len(RULES))
+    rates[list(RULES).index("focus_fire")] = 0.6
+    assert describe_tags(rates, TH) == "Focus fire 60%"
+    assert describe_tags(rates, TagThresholds(min_episode_share=0.7)) == ""
+    rates[0] = 0.9
+    assert describe_tags(rates, TH) == "Full aggression 90%; Focus fire 60%"

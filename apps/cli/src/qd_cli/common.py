@@ -37,6 +37,11 @@ def flags_given(ctx: typer.Context, names) -> str:
     return ", ".join("--" + n.replace("_", "-") for n in names if on_command_line(ctx, n))
 
 
+def format_count(n: int) -> str:
+    """10_000_000 -> '1e7', 1_500_000 -> '1.5e6': a count as the CLI's options take it."""
+    return f"{n:g}".replace("e+0", "e").replace("e+", "e")
+
+
 def parse_count(value: str, name: str, minimum: int = 1) -> int:
     """Accept '2e6', '2000000' or '2_000_000' for integer counts."""
     try:

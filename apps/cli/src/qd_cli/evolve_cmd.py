@@ -11,53 +11,61 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
-    CliError, console, discard_unstarted_run, flags_given, on_command_line, parse_count,
-    prepare_out_dir,
+    CliError, console, discard_unstarted_run, flags_given, format_count, on_command_line,
+    parse_count, prepare_out_dir,
 )
+from qd_core.config import EmitterConfig, EvolveConfig
+from qmix_rl.config import NetworkConfig
 
-# Options that define the search; on --resume they come from the run directory.
-_FIXED_ON_RESUME = ("scenario", "num_envs", "batch_size", "pg_offspring", "iso_sigma",
-                    "line_sigma", "seed_policy", "random_init", "seed", "hidden_size",
-                    "mixer_embed_dim", "mixer_hypernet_hidden",
-                    "gradient_steps", "minibatch_episodes", "buffer_episodes", "learning_rate",
-                    "checkpoint_every", "chunk_iterations", "packing", "matmul_dtype", "out",
-                    "overwrite")
+# Defaults live in the config dataclasses; the options only show them.
+_D, _E, _N = EvolveConfig(), EmitterConfig(), NetworkConfig()
+# On --resume the run's own config.json fixes every option but these.
+_FREE_ON_RESUME = ("total_steps", "resume")
 
 
 def evolve(
     ctx: typer.Context,
-    scenario: str = typer.Option("2s3z", help="SMAX scenario."),
+    scenario: str = typer.Option(_D.scenario, help="SMAX scenario."),
     total_steps: str = typer.Option(
-        "1e8", help="Env steps (iterations x batch x envs x 100). On --resume, extends the run."),
-    num_envs: int = typer.Option(16, help="Scoring envs per offspring, one episode each."),
-    batch_size: int = typer.Option(5, help="Offspring per iteration (PG + GA)."),
-    pg_offspring: int = typer.Option(3, help="Offspring from the QMIX policy-gradient emitter."),
-    iso_sigma: float = typer.Option(0.005, help="Iso+LineDD isotropic noise."),
-    line_sigma: float = typer.Option(0.05, help="Iso+LineDD line noise."),
+        format_count(_D.total_steps), help="Env steps (iterations x batch x envs x 100). On --resume, extends the run."),
+    num_envs: int = typer.Option(_D.num_envs, help="Scoring envs per offspring, one episode each."),
+    batch_size: int = typer.Option(_E.batch_size, help="Offspring per iteration (PG + GA)."),
+    pg_offspring: int = typer.Option(
+        _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
+    iso_sigma: float = typer.Option(_E.iso_sigma, help="Iso+LineDD isotropic noise."),
+    line_sigma: float = typer.Option(_E.line_sigma, help="Iso+LineDD line noise."),
     seed_policy: List[str] = typer.Option(
         [], help="Policy checkpoint (or builtin:<scenario>) put in the initial population; "
                  "repeatable."),
-    random_init: int = typer.Option(5, help="Random genotypes in the initial population."),
+    random_init: int = typer.Option(
+        _D.random_init, help="Random genotypes in the initial population."),
     hidden_size: Optional[int] = typer.Option(
-        None, help="GRU hidden size; default the seed policy's, else 256."),
+        None, help=f"GRU hidden size; default the seed policy's, else {_N.hidden_size}."),
     mixer_embed_dim: Optional[int] = typer.Option(
-        None, help="Mixer embedding size; default the seed policy's, else 16."),
+        None, help=f"Mixer embedding size; default the seed policy's, else "
+                   f"{_N.mixer_embed_dim}."),
     mixer_hypernet_hidden: Optional[int] = typer.Option(
-        None, help="Mixer hypernetwork hidden size; default the seed policy's, else 64."),
-    gradient_steps: int = typer.Option(10, help="QMIX gradient steps per PG offspring."),
-    minibatch_episodes: int = typer.Option(32, help="Episodes per PG minibatch."),
-    buffer_episodes: int = typer.Option(4000, help="Replay capacity in episodes."),
-    learning_rate: float = typer.Option(5e-5, help="Adam learning rate of the PG emitter."),
+        None, help=f"Mixer hypernetwork hidden size; default the seed policy's, else "
+                   f"{_N.mixer_hypernet_hidden}."),
+    gradient_steps: int = typer.Option(
+        _E.gradient_steps, help="QMIX gradient steps per PG offspring."),
+    minibatch_episodes: int = typer.Option(
+        _E.minibatch_episodes, help="Episodes per PG minibatch."),
+    buffer_episodes: int = typer.Option(_E.buffer_episodes, help="Replay capacity in episodes."),
+    learning_rate: float = typer.Option(
+        _E.learning_rate, help="Adam learning rate of the PG emitter."),
     packing: bool = typer.Option(
-        True, help="Pack each PG minibatch's episodes back to back, skipping their padding "
+        bool(_E.pack_shares), help="Pack each PG minibatch's episodes back to back, skipping their padding "
                    "(same gradients; --no-packing for GPUs, where long lanes cost latency)."),
     matmul_dtype: str = typer.Option(
-        "float32", help="Input precision of the PG gradient steps' matmuls: float32, "
+        _E.train_matmul_dtype, help="Input precision of the PG gradient steps' matmuls: float32, "
                         "bfloat16 (faster on CPUs with AVX512-BF16; scoring stays float32) or "
                         "auto (as in qd pretrain, whose default it is)."),
-    seed: int = typer.Option(0, help="PRNG seed: same seed and options, same repertoire."),
-    checkpoint_every: int = typer.Option(100, help="Iterations between resumable checkpoints."),
-    chunk_iterations: int = typer.Option(10, help="Iterations per compiled call (progress)."),
+    seed: int = typer.Option(_D.seed, help="PRNG seed: same seed and options, same repertoire."),
+    checkpoint_every: int = typer.Option(
+        _D.checkpoint_every, help="Iterations between resumable checkpoints."),
+    chunk_iterations: int = typer.Option(
+        _D.chunk_iterations, help="Iterations per compiled call (progress)."),
     out: Path = typer.Option(Path("runs/evolve"), help="Run directory to write."),
     resume: Optional[Path] = typer.Option(None, help="Continue the run in this directory."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
@@ -69,19 +77,16 @@ def evolve(
 
     Example: qd evolve --seed-policy builtin:2s3z --total-steps 2e6 --out runs/evo
     """
-    from qd_core.emitters import EmitterConfig
-    from qd_core.evolve import EvolveConfig
     from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
     from qd_core.run import CONFIG_FILE, load_seed_policies, read_run_config, run_evolution
     from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.config import NetworkConfig
     from qmix_rl.env import UnknownScenarioError
 
     seeds = []
     try:
         steps = parse_count(total_steps, "--total-steps")
         if resume is not None:
-            if given := flags_given(ctx, _FIXED_ON_RESUME):
+            if given := flags_given(ctx, [n for n in ctx.params if n not in _FREE_ON_RESUME]):
                 raise CliError(f"{given} cannot be changed on --resume: the run's own "
                                f"config.json fixes them (only --total-steps may extend it)")
             out = Path(resume)

@@ -9,28 +9,38 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
-    CliError, console, discard_unstarted_run, flags_given, parse_count, prepare_out_dir,
+    CliError, console, discard_unstarted_run, flags_given, format_count, parse_count,
+    prepare_out_dir,
 )
+from qmix_rl.config import PretrainConfig
+
+# Defaults live in the config dataclass; the options only show them.
+_D = PretrainConfig()
 
 
 def pretrain(
     ctx: typer.Context,
-    scenario: str = typer.Option("2s3z", help="SMAX scenario."),
-    total_steps: str = typer.Option("1e7", help="Env steps to train for (e.g. 2e6)."),
-    num_envs: int = typer.Option(16, help="Parallel training envs."),
-    hidden_size: int = typer.Option(256, help="GRU hidden size of the agent network."),
-    gradient_steps: int = typer.Option(8, help="Gradient steps per update (JaxMARL epochs)."),
-    learning_rate: float = typer.Option(5e-5, help="RAdam learning rate."),
-    buffer_size: int = typer.Option(5000, help="Replay capacity in 128-step segments."),
-    target_update: str = typer.Option("soft", help="'soft' (tau 0.1 per update) or 'hard'."),
+    scenario: str = typer.Option(_D.scenario, help="SMAX scenario."),
+    total_steps: str = typer.Option(format_count(_D.total_steps),
+                                    help="Env steps to train for (e.g. 2e6)."),
+    num_envs: int = typer.Option(_D.num_envs, help="Parallel training envs."),
+    hidden_size: int = typer.Option(_D.network.hidden_size,
+                                     help="GRU hidden size of the agent network."),
+    gradient_steps: int = typer.Option(
+        _D.gradient_steps, help="Gradient steps per update (JaxMARL epochs)."),
+    learning_rate: float = typer.Option(_D.learning_rate, help="RAdam learning rate."),
+    buffer_size: int = typer.Option(
+        _D.buffer_size, help=f"Replay capacity in {_D.rollout_steps}-step segments."),
+    target_update: str = typer.Option(
+        _D.target_update, help=f"'soft' (tau {_D.tau:g} per update) or 'hard'."),
     matmul_dtype: str = typer.Option(
-        "auto", help="Input precision of the gradient steps' matmuls: float32, bfloat16 "
+        _D.train_matmul_dtype, help="Input precision of the gradient steps' matmuls: float32, bfloat16 "
                      "(1.3x faster at hidden 256 on CPUs with AVX512-BF16/AMX; acting and "
                      "tests stay float32), or auto: bfloat16 on such a CPU from hidden 128 "
                      "up, else float32."),
-    seed: int = typer.Option(0, help="PRNG seed: same seed and options, same policy."),
-    test_every: float = typer.Option(0.05, help="Share of training between tests."),
-    test_envs: int = typer.Option(512, help="Envs per test (one episode each)."),
+    seed: int = typer.Option(_D.seed, help="PRNG seed: same seed and options, same policy."),
+    test_every: float = typer.Option(_D.test_every, help="Share of training between tests."),
+    test_envs: int = typer.Option(_D.test_envs, help="Envs per test (one episode each)."),
     out: Path = typer.Option(Path("runs/pretrain"), help="Run directory to write."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
     resume: Optional[Path] = typer.Option(
@@ -44,7 +54,7 @@ def pretrain(
     Example: qd pretrain --total-steps 2e5 --hidden-size 64 --out runs/try
     """
     from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.config import NetworkConfig, PretrainConfig
+    from qmix_rl.config import NetworkConfig
     from qmix_rl.env import UnknownScenarioError
     from qmix_rl.pretrain import (
         TrainingDiverged, check_resumable, read_run_config, run_pretraining,

@@ -36,6 +36,9 @@ def render(
     seed: int = typer.Option(0, help="PRNG seed of the episode (the same for every elite)."),
     out: Optional[Path] = typer.Option(None, help="GIF directory; default RUN_DIR/gifs."),
     fps: int = typer.Option(20, help="GIF frames per second (4 frames per env step)."),
+    compact: bool = typer.Option(
+        False, help="About 2.4x smaller GIFs (unchanged pixels left transparent), for about "
+                    "0.35 s more per GIF."),
     overwrite: bool = typer.Option(False, help="Replace existing GIFs of these cells."),
 ) -> None:
     """Render one episode per elite as RUN_DIR/gifs/cell_<i>.gif, units by type and team,
@@ -47,7 +50,7 @@ def render(
 
     from playstyle_eval.render import render_gif
     from playstyle_eval.report import GIF_DIR
-    from qmix_rl.checkpoint import atomic_write_text
+    from qmix_rl.fileio import atomic_write_text
     from qmix_rl.env import TeamEnv
     from qmix_rl.networks import TeamNetworks
 
@@ -76,7 +79,7 @@ def render(
             caption += f"\n{tags[cell]}"
         start = time.perf_counter()
         path = render_gif(gif_dir / f"cell_{cell}.gif", team_env, nets, rep.elite(cell), key,
-                          caption=caption, fps=fps)
+                          caption=caption, fps=fps, compact=compact)
         entries[path.name] = {"file": path.name, "cell": int(cell), "seed": seed,
                               "caption": caption}
         console.print(f"[{i}/{len(chosen)}] {path} ({time.perf_counter() - start:.1f} s)")

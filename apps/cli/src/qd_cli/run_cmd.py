@@ -149,9 +149,7 @@ def run(
     if show_preset is not None:
         typer.echo(resolve_preset(show_preset).read_text(), nl=False)
         return
-    from qd_cli.main import app
-
-    group = typer.main.get_command(app)
+    group = ctx.find_root().command  # the `qd` group: every stage is one of its commands
     if resume is not None:
         if given := flags_given(ctx, ("preset", "out", "overwrite")):
             raise CliError(f"{given} cannot be given with --resume: the run directory's own "
@@ -204,16 +202,14 @@ def run(
 
     # Parse every stage's command line now, so a typo in the preset fails before an
     # hour of pretraining rather than after it.
-    from typer._click.exceptions import ClickException
-
     for stage, args in plan:
         try:
             group.commands[stage].make_context(stage, list(args))
-        except ClickException as e:
+        except typer.TyperException as e:  # click's usage errors
             raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
     if data.get("tags"):
         _check_tags(data["tags"], preset_path)
-    from qmix_rl.checkpoint import atomic_write_text
+    from qmix_rl.fileio import atomic_write_text
 
     if resume is None:
         out = prepare_out_dir(out, overwrite)
@@ -235,7 +231,7 @@ def run(
         t0 = time.perf_counter()
         try:
             code = group.main([stage, *args], prog_name="qd", standalone_mode=False)
-        except ClickException as e:
+        except typer.TyperException as e:  # click's usage errors
             console.print(f"[bold red]error:[/] {e.format_message()}")
             code = 2
         if code == 130:  # Ctrl-C: the stage kept its last checkpoint

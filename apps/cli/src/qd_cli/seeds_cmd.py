@@ -9,7 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import CliError, console, discard_unstarted_run, parse_count, prepare_out_dir
-from qmix_rl.shaping import SeedsConfig, seed_pretrain_defaults
+from qmix_rl.config import SeedsConfig, seed_pretrain_defaults
 
 # Defaults live in the config dataclasses; the options only show them.
 _SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()

@@ -24,7 +24,7 @@ from playstyle_eval.tags import (
 )
 from qd_core.repertoire import Repertoire, RepertoireError
 from qd_core.scoring import fitness_from_stats
-from qmix_rl.checkpoint import atomic_write_csv
+from qmix_rl.fileio import atomic_write_csv
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamEnv, TeamSpec
 from qmix_rl.networks import TeamNetworks, TeamParams

@@ -19,7 +19,8 @@ from typing import Optional
 from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation, win_rate_text
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES, TagThresholds
-from qmix_rl.checkpoint import BUILTIN_PREFIX, atomic_write_text, resolve_policy_path
+from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
+from qmix_rl.fileio import atomic_write_text
 
 REPORT_FILE = "report.html"
 GIF_DIR = "gifs"
@@ -135,6 +136,30 @@ def _repertoire_quality(run_dir: Path) -> str:
             "filled cell.</p>")
 
 
+def _league(run_dir: Path) -> str:
+    """The matchup matrix and, per participant, its hardest counter and what it beats."""
+    from playstyle_eval.league import LEAGUE_FILE, LEAGUE_PNG, read_league, standings
+
+    path = run_dir / LEAGUE_FILE
+    if not path.is_file():
+        return _missing("league", f"qd league {run_dir} --top 10 --include-heuristic")
+    table = read_league(path)
+    out = []
+    if (run_dir / LEAGUE_PNG).is_file():
+        out.append(_image(run_dir / LEAGUE_PNG, "league matrix"))
+    episodes = int(table["episodes"].iloc[0]) if len(table) else 0
+    out.append(f"<p>Each pair played {episodes} battles per side on the same keys; a cell is "
+               "the row's win rate as team 0 against the column as team 1. Over both sides:"
+               "</p><table><tr><th>team</th><th>mean win rate</th><th>hardest counter "
+               "(its win rate there)</th><th>beats</th></tr>")
+    for s in standings(table):
+        out.append(f"<tr><td>{html.escape(s.name)}</td><td>{100 * s.mean_win_rate:.0f}%</td>"
+                   f"<td>{html.escape(s.hardest_counter)} ({100 * s.counter_win_rate:.0f}%)</td>"
+                   f"<td>{html.escape(', '.join(s.beats) or '-')}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
 def _gifs(run_dir: Path, gif_dir: Path) -> str:
     gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
         if gif_dir.is_dir() else []
@@ -182,6 +207,7 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
     parts += [f"<h3>{html.escape(ref)}</h3>{_image(p, ref)}" for ref, p in curves] or [
         "<p>No seed policy with a learning curve.</p>"]
     parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
+              "<h2>League: the elites against each other</h2>", _league(run_dir),
               "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),
               "<h2>Config</h2>", f"<pre>{html.escape(json.dumps(config, indent=2))}</pre>",
               "</body></html>"]

@@ -332,11 +332,6 @@ def tag_episodes(units: UnitTrace, table: UnitTable, th: TagThresholds,
     ])
 
 
-def tags_from_rates(rates: np.ndarray, th: TagThresholds) -> list[str]:
-    """Labels of the tags whose episode share reaches `min_episode_share`."""
-    return [TAG_LABELS[n] for n, r in zip(TAG_NAMES, np.asarray(rates)) if r >= th.min_episode_share]
-
-
 def describe_tags(rates: np.ndarray, th: TagThresholds) -> str:
     """'Focus fire 92%; Full aggression 61%': the tags an elite carries, with how often
     each fired, most frequent first."""

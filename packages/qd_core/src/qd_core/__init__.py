@@ -2,6 +2,6 @@
 Iso+LineDD, seeded with pretrained policies, over the thesis' 10x10 grid.
 
 Public entry points: `run_evolution` (qd_core.run), `load_repertoire` / `export_elite`
-(qd_core.repertoire), `EvolveConfig` (qd_core.evolve)."""
+(qd_core.repertoire), `EvolveConfig` and `EmitterConfig` (qd_core.config)."""
 
 __version__ = "0.1.0"

@@ -9,7 +9,6 @@ so every iteration draws new minibatches (the thesis' emitter reused one key for
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import partial
 from typing import Optional
 
@@ -21,38 +20,13 @@ from qdax.core.emitters.multi_emitter import MultiEmitter
 from qdax.core.emitters.mutation_operators import isoline_variation
 from qdax.core.emitters.standard_emitters import MixingEmitter
 
+from qd_core.config import EmitterConfig
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
 from qmix_rl.rollout import Transitions
 from qmix_rl.train import episode_gradient_updates
-
-
-@dataclass(frozen=True)
-class EmitterConfig:
-    pg_offspring: int = 3
-    ga_offspring: int = 2
-    gradient_steps: int = 10
-    minibatch_episodes: int = 32
-    learning_rate: float = 5e-5
-    max_grad_norm: float = 10.0
-    tau: float = 0.1  # offspring = tau * trained + (1 - tau) * parent
-    buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
-    iso_sigma: float = 0.005
-    line_sigma: float = 0.05
-    # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
-    # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
-    # compiles its own gradient step.
-    pack_shares: tuple[float, ...] = (0.5, 0.625, 0.75)
-    train_matmul_dtype: str = "float32"  # see qmix_rl's PretrainConfig
-
-    def __post_init__(self):
-        object.__setattr__(self, "pack_shares", tuple(self.pack_shares))  # JSON gives lists
-
-    @property
-    def batch_size(self) -> int:
-        return self.pg_offspring + self.ga_offspring
 
 
 def episodes_to_segments(episodes: Transitions, hidden_size: int) -> Segment:

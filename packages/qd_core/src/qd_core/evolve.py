@@ -1,115 +1,31 @@
-"""MAP-Elites over QMIX teams on QDax: the config, the scoring function, and the compiled
-pieces of the loop (initial repertoire, chunks of iterations).
+"""MAP-Elites over QMIX teams on QDax: the scoring function and the compiled pieces of the
+loop (initial repertoire, chunks of iterations); the config is `qd_core.config.EvolveConfig`.
 
 `run.py` drives these pieces and writes the run directory; this module holds no I/O.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import replace
 from functools import lru_cache, partial
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 from qdax.core.map_elites import MAPElites
 from qdax.utils.metrics import default_qd_metrics
 
-from qd_core.emitters import EmitterConfig, episodes_to_segments, make_emitter
+from qd_core.config import EvolveConfig
+from qd_core.emitters import episodes_to_segments, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team
-from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.precision import resolve_matmul_dtype
 from qmix_rl.rollout import Record, greedy_rollout
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), SPEC "QD part"
 METRIC_NAMES = ("coverage", "max_fitness", "qd_score")
-
-
-@dataclass(frozen=True)
-class EvolveConfig:
-    """One MAP-Elites run; defaults are the thesis' headline configuration."""
-
-    scenario: str = "2s3z"
-    total_steps: int = 100_000_000  # env steps = iterations x batch x num_envs x max_steps
-    num_envs: int = 16  # scoring envs per offspring, one episode each
-    random_init: int = 5  # random genotypes in the initial population (besides seeds)
-    seed: int = 0
-    checkpoint_every: int = 100  # iterations between saves of the full run state
-    chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
-    network: NetworkConfig = field(default_factory=NetworkConfig)
-    emitter: EmitterConfig = field(default_factory=EmitterConfig)
-    loss: QmixLossConfig = field(default_factory=QmixLossConfig)
-
-    def env_steps_per_iteration(self, max_steps: int) -> int:
-        # SPEC counts every scoring env as a full episode of max_steps steps.
-        return self.emitter.batch_size * self.num_envs * max_steps
-
-    def total_iterations(self, max_steps: int) -> int:
-        return self.total_steps // self.env_steps_per_iteration(max_steps)
-
-    def validate(self, max_steps: int = 100) -> None:
-        """Raise ValueError naming the bad setting and what would be valid."""
-        from qmix_rl.env import check_scenario
-
-        check_scenario(self.scenario)
-        e = self.emitter
-        for name, value in (("num_envs", self.num_envs), ("checkpoint_every", self.checkpoint_every),
-                            ("chunk_iterations", self.chunk_iterations),
-                            ("batch_size", e.batch_size), ("gradient_steps", e.gradient_steps),
-                            ("minibatch_episodes", e.minibatch_episodes),
-                            ("buffer_episodes", e.buffer_episodes)):
-            if value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
-        if e.pg_offspring < 0 or e.ga_offspring < 0:
-            raise ValueError(
-                f"offspring counts cannot be negative (pg {e.pg_offspring}, ga {e.ga_offspring})"
-            )
-        if self.random_init < 0:
-            raise ValueError(f"random_init cannot be negative, got {self.random_init}")
-        if not 0 < e.tau <= 1:
-            raise ValueError(f"tau must be in (0, 1], got {e.tau}")
-        check_matmul_dtype(e.train_matmul_dtype)
-        if not all(0 < s < 1 for s in e.pack_shares):
-            raise ValueError(f"pack_shares must lie in (0, 1), got {list(e.pack_shares)}")
-        if e.learning_rate <= 0 or e.iso_sigma < 0 or e.line_sigma < 0:
-            raise ValueError("learning_rate must be positive and the GA sigmas non-negative")
-        if e.pg_offspring and e.buffer_episodes < e.minibatch_episodes:
-            raise ValueError(
-                f"buffer_episodes ({e.buffer_episodes}) must hold at least one minibatch "
-                f"({e.minibatch_episodes} episodes)"
-            )
-        per_iteration = self.env_steps_per_iteration(max_steps)
-        if self.total_steps < per_iteration:
-            raise ValueError(
-                f"total_steps ({self.total_steps:,}) is less than one iteration "
-                f"(batch {e.batch_size} x {self.num_envs} envs x {max_steps} steps = "
-                f"{per_iteration:,})"
-            )
-        self.network.validate()
-
-    def resolved(self) -> "EvolveConfig":
-        """This config with "auto" settings replaced by what they mean on the machine running it."""
-        dtype = resolve_matmul_dtype(self.emitter.train_matmul_dtype, self.network.hidden_size)
-        return replace(self, emitter=replace(self.emitter, train_matmul_dtype=dtype))
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EvolveConfig":
-        d = dict(d)
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown evolve settings: {sorted(unknown)}")
-        for name, kind in (("network", NetworkConfig), ("emitter", EmitterConfig),
-                           ("loss", QmixLossConfig)):
-            if name in d:
-                d[name] = kind(**d[name])
-        return cls(**d)
 
 
 class Evolution(NamedTuple):

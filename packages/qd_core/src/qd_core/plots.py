@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from qd_core.grid import GRID_SHAPE
-from qmix_rl.checkpoint import atomic_write_bytes
+from qmix_rl.fileio import atomic_write_bytes
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")  # files only; never needs a display
@@ -22,7 +22,7 @@ def _pyplot():
 
 def figure_png(fig) -> bytes:
     """A figure as PNG bytes; the figure is closed."""
-    plt = _pyplot()
+    plt = pyplot()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
@@ -38,7 +38,7 @@ def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_
     """A figure of one value per cell (row = ally spread, col = movement share, cell 0
     bottom-left); every cell shows its index, cells with a finite value also the value.
     NaN or -inf cells are grey. Labels on cells darker than `dark_below` are white."""
-    plt = _pyplot()
+    plt = pyplot()
     rows, cols = GRID_SHAPE
     grid = np.asarray(values, float).reshape(rows, cols)  # index = col + cols * row
     shown = np.ma.masked_invalid(np.where(np.isfinite(grid), grid, np.nan))
@@ -73,7 +73,7 @@ def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
 
 
 def plot_curves(path: Path, rows: list[dict], title: str) -> None:
-    plt = _pyplot()
+    plt = pyplot()
     steps = [r["env_steps"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (key, label) in zip(axes, (("coverage", "coverage (%)"),

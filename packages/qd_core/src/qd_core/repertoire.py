@@ -1,11 +1,12 @@
 """The repertoire file and the run-state checkpoint, both safetensors plus JSON metadata.
 
-`repertoire.safetensors` (format "qd_core.repertoire", version 1), one row per grid cell:
+`repertoire.safetensors` (format "qd_core.repertoire", version 2), one row per grid cell:
   genotype/agent/...  genotype/mixer/...   each team's parameters, leading axis = cell
   fitness (C,)        -inf for an empty cell
   descriptor (C, 2)   movement share, ally spread of the stored elite
   centroid (C, 2)     the cell's centre; cell index = col + 10 * row
-metadata: format, format_version, package_version, scenario, spec, network, config (JSON).
+metadata: format, format_version, package_version, scenario, spec, network, config (JSON),
+sha256 (the checksum, see qmix_rl.fileio).
 
 `run_state.safetensors` holds every array of the loop state (repertoire, emitter state with
 its replay buffer, PRNG key) under its pytree path, and in its metadata the iteration and the
@@ -22,14 +23,13 @@ from typing import Any, Optional
 
 import jax
 import numpy as np
-from safetensors import SafetensorError, safe_open
-from safetensors.numpy import save as st_save
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_bytes, check_format, load_state, params_to_tensors,
-    read_state_info, save_policy, save_state, tensors_to_params,
+    CheckpointError, check_format, load_state, params_to_tensors, read_state_info, save_policy,
+    save_state, tensors_to_params,
 )
+from qmix_rl.fileio import FileFormatError, load_safetensors, save_safetensors
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamSpec
 from qmix_rl.networks import TeamParams
@@ -38,24 +38,18 @@ REPERTOIRE_FILE = "repertoire.safetensors"
 RUN_STATE_FILE = "run_state.safetensors"
 REPERTOIRE_FORMAT = "qd_core.repertoire"
 RUN_STATE_FORMAT = "qd_core.run_state"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
 
 
-class RepertoireError(ValueError):
+class RepertoireError(FileFormatError):
     """A repertoire or run-state file that is missing, damaged or from another setup."""
 
 
 def _read(path: Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    if not path.is_file():
-        raise RepertoireError(f"{kind} file {str(path)!r} does not exist")
     try:
-        # Tensor by tensor from the mapped file, not via one bytes copy of the whole file.
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-            tensors = {name: f.get_tensor(name) for name in f.keys()}
-    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
-        raise RepertoireError(f"{str(path)!r} is not a readable {kind} file (damaged?): {e}") from None
-    return tensors, meta
+        return load_safetensors(path, f"{kind} file")
+    except FileFormatError as e:
+        raise RepertoireError(str(e)) from None
 
 
 def _check_format(path: Path, meta: dict, fmt: str) -> None:
@@ -111,7 +105,7 @@ def save_repertoire(path: Path, repertoire, spec: TeamSpec, network: NetworkConf
         "spec": json.dumps(spec.to_dict()), "network": json.dumps(network.__dict__),
         "config": json.dumps(config),
     }
-    atomic_write_bytes(Path(path), st_save(tensors, metadata=meta))
+    save_safetensors(Path(path), tensors, meta)
     return Path(path)
 
 

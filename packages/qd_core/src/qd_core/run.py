@@ -23,17 +23,15 @@ from typing import Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from qd_core.evolve import (
-    METRIC_NAMES, EvolveConfig, compile_chunks, initial_population, make_evolution,
-)
+from qd_core.config import EvolveConfig
+from qd_core.evolve import METRIC_NAMES, compile_chunks, initial_population, make_evolution
 from qd_core.plots import plot_curves, plot_heatmap
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, read_run_state_info,
     save_repertoire, save_run_state,
 )
-from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_csv, atomic_write_text, load_policy_checkpoint, policy_files,
-)
+from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, policy_files
+from qmix_rl.fileio import atomic_write_csv, atomic_write_text
 from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamParams

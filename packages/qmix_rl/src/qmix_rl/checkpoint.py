@@ -1,5 +1,5 @@
 """Policy checkpoints and resumable run states: safetensors files, tensors plus JSON
-metadata. No pickle anywhere.
+metadata and a checksum (written and checked by `qmix_rl.fileio`). No pickle anywhere.
 
 Policy metadata: format name and version, package version, scenario, TeamSpec sizes,
 NetworkConfig and the full training config. Loading rebuilds the expected parameter tree from
@@ -12,109 +12,31 @@ shapes, so a file from another config is refused rather than half-used.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
-import os
-import tempfile
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
-from safetensors import SafetensorError, safe_open
-from safetensors.numpy import load as st_load
-from safetensors.numpy import save as st_save
 
 from qmix_rl import __version__
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamEnv, TeamSpec
+from qmix_rl.fileio import (
+    FileFormatError, SafetensorsReader, load_safetensors, read_metadata, save_safetensors,
+)
 from qmix_rl.networks import TeamNetworks, TeamParams
 
 FORMAT = "qmix_rl.policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
 BUILTIN_PREFIX = "builtin:"
 BUILTIN_DIR = Path(__file__).parent / "policies"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(FileFormatError):
     """A checkpoint that is missing, damaged, or does not fit what it is used for."""
-
-
-def atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    """Have `write(tmp_path)` fill a temporary file in the same folder, then rename it over
-    `path`: readers never see half a file, and a crash leaves the old one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        # mkstemp creates 0600; give the file the permissions a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-_SAFETENSORS_DTYPES = {
-    "float64": "F64", "float32": "F32", "float16": "F16", "bfloat16": "BF16", "int64": "I64",
-    "int32": "I32", "int16": "I16", "int8": "I8", "uint64": "U64", "uint32": "U32",
-    "uint16": "U16", "uint8": "U8", "bool": "BOOL",
-}
-
-
-def write_safetensors(path: str, tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
-    """Write a safetensors file array by array, straight from each array's memory.
-
-    The safetensors package builds the whole file's bytes first, which doubles a
-    gigabyte-sized replay buffer at every checkpoint. The format is simple enough to stream:
-    a little-endian u64 header length, a JSON header (dtype, shape and byte range of each
-    tensor, plus string metadata) padded to 8 bytes, then the raw little-endian data."""
-    header: dict[str, Any] = {"__metadata__": metadata}
-    arrays, offset = [], 0
-    for name in sorted(tensors):
-        a = np.asarray(tensors[name])
-        if not a.flags.c_contiguous:  # (np.ascontiguousarray would turn scalars into 1-d)
-            a = a.copy(order="C")
-        if a.dtype.byteorder == ">":
-            a = a.astype(a.dtype.newbyteorder("<"))
-        header[name] = {"dtype": _SAFETENSORS_DTYPES[a.dtype.name], "shape": list(a.shape),
-                        "data_offsets": [offset, offset + a.nbytes]}
-        arrays.append(a)
-        offset += a.nbytes
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(len(text).to_bytes(8, "little"))
-        f.write(text)
-        for a in arrays:
-            if a.nbytes:
-                f.write(memoryview(a.reshape(-1).view(np.uint8)))
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
-def atomic_write_csv(path: Path, columns: Sequence[str], rows: list[dict]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=columns)
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
 
 
 def flatten_tree(tree: Any, prefix: str) -> dict[str, np.ndarray]:
@@ -156,7 +78,7 @@ def save_policy(
         "config": json.dumps(config or {}),
         "extra": json.dumps(extra or {}),
     }
-    atomic_write_bytes(Path(path), st_save(params_to_tensors(params), metadata=metadata))
+    save_safetensors(Path(path), params_to_tensors(params), metadata)
     return Path(path)
 
 
@@ -222,17 +144,10 @@ def load_policy_checkpoint(
     if not path.is_file():
         raise CheckpointError(f"policy checkpoint {str(path)!r} does not exist")
     try:
-        raw = path.read_bytes()
-        tensors = st_load(raw)
-        from safetensors import safe_open  # metadata is only exposed through safe_open
-
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
+        tensors, meta = load_safetensors(path, "policy checkpoint")
+    except FileFormatError as e:
         raise CheckpointError(
-            f"{str(path)!r} is not a readable policy checkpoint (damaged or another kind of "
-            f"file): {e}. Re-create it with `qd pretrain` or pass another checkpoint."
-        ) from None
+            f"{e}. Re-create it with `qd pretrain` or pass another checkpoint.") from None
     if meta.get("format") != FORMAT:
         raise CheckpointError(
             f"{str(path)!r} is not a qmix_rl policy checkpoint (format {meta.get('format')!r})"
@@ -293,8 +208,7 @@ def save_state(path: Path, state: Any, fmt: str, version: int, info: dict) -> No
     file in memory first would double them."""
     meta = {"format": fmt, "format_version": str(version), "package_version": __version__,
             "info": json.dumps(info)}
-    tensors = _flat_with_names(state)
-    atomic_write(Path(path), lambda tmp: write_safetensors(tmp, tensors, meta))
+    save_safetensors(Path(path), _flat_with_names(state), meta)
 
 
 def check_format(path: Path, meta: dict, fmt: str, version: int) -> None:
@@ -316,26 +230,19 @@ def _state_info(path: Path, meta: dict, fmt: str, version: int) -> dict:
         raise CheckpointError(f"{str(path)!r} has damaged metadata: {e}") from None
 
 
-def _unreadable(path: Path, e: Exception) -> CheckpointError:
-    return CheckpointError(f"{str(path)!r} is not a readable run state (damaged?): {e}")
-
-
 def read_state_info(path: Path, fmt: str, version: int) -> dict:
-    """The `info` of a `save_state` file, without reading its arrays."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"run state file {str(path)!r} does not exist")
+    """The `info` of a `save_state` file, without reading its arrays (nor checking them)."""
     try:
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
-        raise _unreadable(path, e) from None
-    return _state_info(path, meta, fmt, version)
+        meta = read_metadata(Path(path), "run state")
+    except FileFormatError as e:
+        raise CheckpointError(str(e)) from None
+    return _state_info(Path(path), meta, fmt, version)
 
 
 def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, dict]:
     """Fill `template` (a pytree of arrays or ShapeDtypeStructs) from a `save_state` file;
-    returns (state as device arrays, info). Raises CheckpointError naming what does not fit.
+    returns (state as device arrays, info). Raises CheckpointError naming what does not fit,
+    or that the file does not match its checksum.
 
     Leaf by leaf from the mapped file, each copied into a device array that the caller can
     donate, so a gigabyte buffer is in memory once, not as a numpy copy plus a device one."""
@@ -344,11 +251,11 @@ def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, 
     paths, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     try:
-        with safe_open(str(path), framework="numpy") as f:
-            names = set(f.keys())
+        with SafetensorsReader(path, "run state") as f:
+            names = set(f.names)
             for p, want in paths:
                 name = jax.tree_util.keystr(p)
-                got = f.get_tensor(name) if name in names else None
+                got = f.get(name) if name in names else None
                 if got is None or got.shape != tuple(want.shape) or got.dtype != want.dtype:
                     raise CheckpointError(
                         f"{str(path)!r} does not match this run's config at {name} (expected "
@@ -357,10 +264,11 @@ def load_state(path: Path, template: Any, fmt: str, version: int) -> tuple[Any, 
                     )
                 leaves.append(jnp.array(got, copy=True))
                 del got
+            if len(names) != len(leaves):
+                raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")
+            f.verify()
     except CheckpointError:
         raise
-    except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
-        raise _unreadable(path, e) from None
-    if len(names) != len(leaves):
-        raise CheckpointError(f"{str(path)!r} holds arrays this run does not have")
+    except FileFormatError as e:
+        raise CheckpointError(str(e)) from None
     return jax.tree_util.tree_unflatten(treedef, leaves), info

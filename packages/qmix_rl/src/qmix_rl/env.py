@@ -49,6 +49,16 @@ def make_smax(scenario: str) -> HeuristicEnemySMAX:
     return HeuristicEnemySMAX(scenario=map_name_to_scenario(scenario), **ENV_KWARGS)
 
 
+def make_two_sided_smax(scenario: str):
+    """The same SMAX with both teams policy-controlled: JaxMARL's base `SMAX`, with the
+    settings of `make_smax` that concern the env (the attack mode is the heuristic's)."""
+    from jaxmarl.environments.smax import SMAX
+
+    check_scenario(scenario)
+    kwargs = {k: v for k, v in ENV_KWARGS.items() if k != "attack_mode"}
+    return SMAX(scenario=map_name_to_scenario(scenario), **kwargs)
+
+
 @dataclass(frozen=True)
 class TeamSpec:
     """Sizes a policy is built for; a checkpoint records them so loading can check them."""
@@ -95,16 +105,24 @@ class TeamEnv:
     # --- conversions between JaxMARL's dicts and team arrays -------------------------
     def team_obs(self, obs: dict[str, jax.Array]) -> jax.Array:
         """(num_agents, obs_size): padded raw observation + one-hot agent id."""
-        rows = [
-            jnp.pad(obs[a], (0, self.raw_obs_size - obs[a].shape[-1])) for a in self.agents
-        ]
+        return self.policy_obs([obs[a] for a in self.agents])
+
+    def policy_obs(self, rows) -> jax.Array:
+        """Raw observations of the team's units, in agent order (a list, or an array with
+        units first) -> the network's input: padded, with the one-hot agent id."""
+        rows = [jnp.pad(r, (0, self.raw_obs_size - r.shape[-1])) for r in rows]
         return jnp.concatenate([jnp.stack(rows), jnp.eye(self.num_agents)], axis=-1)
+
+    def policy_avail(self, rows) -> jax.Array:
+        """Availability masks of the team's units -> (num_agents, num_actions) bool, padded
+        actions never available."""
+        rows = [jnp.pad(r, (0, self.num_actions - r.shape[-1])) for r in rows]
+        return jnp.stack(rows).astype(bool)
 
     def avail_actions(self, state) -> jax.Array:
         """(num_agents, num_actions) bool; padded actions are never available."""
         avail = self.env.get_avail_actions(state)
-        rows = [jnp.pad(avail[a], (0, self.num_actions - avail[a].shape[-1])) for a in self.agents]
-        return jnp.stack(rows).astype(bool)
+        return self.policy_avail([avail[a] for a in self.agents])
 
     def actions_dict(self, actions: jax.Array) -> dict[str, jax.Array]:
         return {a: actions[i] for i, a in enumerate(self.agents)}

@@ -9,12 +9,13 @@ import jax
 import jax.numpy as jnp
 
 from qmix_rl.checkpoint import load_policy_checkpoint
-from qmix_rl.env import TeamEnv
+from qmix_rl.env import TeamEnv, make_two_sided_smax
 from qmix_rl.networks import TeamNetworks
+from qmix_rl.sides import SideAdapter
 
 
 class Policy:
-    """A greedy QMIX team. Example::
+    """A greedy QMIX team, playing SMAX's team 0 (the allies) or team 1. Example::
 
         policy = qmix_rl.load_policy("builtin:2s3z")
         env = policy.make_env()
@@ -23,37 +24,54 @@ class Policy:
         actions, hidden = policy.act(hidden, obs, env.get_avail_actions(state))
         obs, state, rewards, dones, infos = env.step(key, state, actions)
 
+    With `team=1` it controls the enemies of a two-sided SMAX (`make_env()` then gives
+    JaxMARL's base `SMAX`, both teams acting); `act` reads the `enemy_<i>` entries and
+    returns actions for them, through `qmix_rl.sides.SideAdapter`.
+
     `act` is jitted; reset `hidden` with `initial_hidden()` when an episode starts.
     """
 
-    def __init__(self, checkpoint):
+    def __init__(self, checkpoint, team: int = 0):
+        if team not in (0, 1):
+            raise ValueError(f"team must be 0 or 1, got {team!r}")
         self.checkpoint = checkpoint
         self.params = checkpoint.params
+        self.team = team
         self.team_env = TeamEnv(checkpoint.spec.scenario)
         self.nets = TeamNetworks(checkpoint.spec, checkpoint.network)
         self.scenario = checkpoint.spec.scenario
-        self.agents = self.team_env.agents
+        if team == 0:
+            self.agents = self.team_env.agents
+        else:
+            self._adapter = SideAdapter(self.team_env.env._env)
+            self.agents = [f"enemy_{i}" for i in range(self.team_env.num_agents)]
 
     def make_env(self):
-        """The SMAX env (JaxMARL HeuristicEnemySMAX) this policy was trained on."""
-        return self.team_env.env
+        """Team 0: the SMAX env this policy was trained on (JaxMARL's HeuristicEnemySMAX).
+        Team 1: the same SMAX with both teams acting (JaxMARL's SMAX)."""
+        return self.team_env.env if self.team == 0 else make_two_sided_smax(self.scenario)
 
     def initial_hidden(self) -> jax.Array:
         return self.nets.initial_hidden(())
 
     @partial(jax.jit, static_argnums=0)
     def act(self, hidden, obs: dict, avail_actions: dict):
-        """Greedy actions {agent: int} for one env, and the next GRU state."""
-        team_obs = self.team_env.team_obs(obs)
-        avail = jnp.stack(
-            [jnp.pad(avail_actions[a], (0, self.team_env.num_actions - avail_actions[a].shape[-1]))
-             for a in self.agents]
-        ).astype(bool)
-        hidden, q = self.nets.act_step(self.params.agent, hidden[None], team_obs[None], avail[None])
+        """Greedy actions {agent: int} of this policy's team for one env, and the next GRU
+        state. `obs` and `avail_actions` are the env's dicts (other agents are ignored)."""
+        rows = jnp.stack([obs[a] for a in self.agents])
+        avail = jnp.stack([avail_actions[a] for a in self.agents])
+        if self.team == 1:
+            rows, avail = self._adapter.observation(rows), self._adapter.avail(avail)
+        hidden, q = self.nets.act_step(self.params.agent, hidden[None],
+                                       self.team_env.policy_obs(rows)[None],
+                                       self.team_env.policy_avail(avail)[None])
         actions = jnp.argmax(q[0], axis=-1)
-        return self.team_env.actions_dict(actions), hidden[0]
+        if self.team == 1:
+            actions = self._adapter.actions(actions)
+        return {a: actions[i] for i, a in enumerate(self.agents)}, hidden[0]
 
 
-def load_policy(ref: str | Path) -> Policy:
-    """Load a checkpoint path or `builtin:<scenario>` as a ready-to-act Policy."""
-    return Policy(load_policy_checkpoint(ref))
+def load_policy(ref: str | Path, team: int = 0) -> Policy:
+    """Load a checkpoint path or `builtin:<scenario>` as a ready-to-act Policy for `team`
+    (0: SMAX's allies, as trained; 1: the enemies of a two-sided SMAX)."""
+    return Policy(load_policy_checkpoint(ref), team)

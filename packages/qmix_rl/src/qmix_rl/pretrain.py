@@ -27,9 +27,9 @@ import jax
 import numpy as np
 
 from qmix_rl.checkpoint import (
-    CheckpointError, atomic_write_bytes, atomic_write_csv, atomic_write_text, load_state,
-    read_state_info, save_policy, save_state,
+    CheckpointError, load_state, read_state_info, save_policy, save_state,
 )
+from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
@@ -40,7 +40,7 @@ POLICY_FILE = "policy.safetensors"
 CONFIG_FILE = "config.json"
 TRAIN_STATE_FILE = "train_state.safetensors"
 TRAIN_STATE_FORMAT = "qmix_rl.train_state"
-TRAIN_STATE_VERSION = 1
+TRAIN_STATE_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
 STATE_SAVE_GAP = 19.0  # see save_train_state
 CURVE_COLUMNS = ("env_steps", "test_return", "test_win_rate", "loss", "wall_time")
 

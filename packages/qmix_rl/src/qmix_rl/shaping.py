@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -29,11 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qmix_rl.checkpoint import (
-    atomic_write_csv, atomic_write_text, load_policy_checkpoint, save_policy,
-)
-from qmix_rl.config import PretrainConfig
+from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
+from qmix_rl.config import SeedsConfig
 from qmix_rl.env import TeamEnv
+from qmix_rl.fileio import atomic_write_csv, atomic_write_text
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
@@ -41,49 +40,6 @@ from qmix_rl.rollout import (
     FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, behaviour_descriptors, greedy_rollout,
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
-
-# Either side of the bundled 2s3z policy's movement share (~0.3): a target is a direction
-# to pull in, and winning pulls back, so a seed lands between its target and its start.
-DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
-
-
-def seed_pretrain_defaults() -> PretrainConfig:
-    """Training settings of a seed: the CPU-sized recipe of the bundled policy, a small
-    replay (one per seed) and little exploration, since every seed starts strong. 1.5e6
-    steps per seed made `builtin:2s3z_seeds`; at 2e5 the seeds move too little to help."""
-    return PretrainConfig(
-        total_steps=1_500_000, num_envs=16, gradient_steps=2, learning_rate=3e-4,
-        buffer_size=500, learning_starts=2_048, eps_start=0.2, eps_finish=0.05,
-        eps_decay=0.5, test_envs=128, train_matmul_dtype="float32",
-    )
-
-
-@dataclass(frozen=True)
-class SeedsConfig:
-    """One `qd seeds` run. `train.total_steps` is per seed; `train.network` is replaced by
-    the init policy's sizes."""
-
-    init_policy: str = "builtin:2s3z"
-    targets: tuple[float, ...] = DEFAULT_TARGETS  # movement shares, one seed each
-    weight: float = 0.05
-    train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
-
-    def __post_init__(self):  # JSON gives lists
-        object.__setattr__(self, "targets", tuple(map(float, self.targets)))
-
-    def validate(self) -> None:
-        if not self.targets:
-            raise ValueError("give at least one behaviour target")
-        for t in self.targets:
-            if not 0.0 <= t <= 1.0:
-                raise ValueError(f"a target is a movement share in [0, 1], got {t}")
-        if not self.weight > 0:
-            raise ValueError(f"the shaping weight must be positive, got {self.weight}")
-        self.train.validate()
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state

@@ -1,0 +1,102 @@
+"""`qd league`: the chosen elites play each other on both sides of SMAX."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from qd_cli.common import CliError, console
+from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
+from playstyle_eval.config import LeagueConfig
+
+_D = LeagueConfig()
+
+
+def league(
+    run_dir: Path = typer.Argument(..., help="An evolve run directory."),
+    threshold: float = typer.Option(2.0, help="Every elite with fitness above this plays."),
+    top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
+    cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
+    policy: List[str] = typer.Option(
+        [], help="Also a policy checkpoint (or builtin:<scenario>) of the same scenario and "
+                 "network sizes; repeatable."),
+    include_heuristic: bool = typer.Option(
+        False, help="Also JaxMARL's heuristic team, on either side."),
+    num_envs: int = typer.Option(_D.num_envs, help="Battles per ordered pair (same keys for "
+                                                   "every pair)."),
+    seed: int = typer.Option(_D.seed, help="PRNG seed of the battles."),
+    pair_batch: int = typer.Option(_D.pair_batch, help="Pairs vmapped together (memory vs "
+                                                       "speed)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing league.csv."),
+) -> None:
+    """Every ordered pair of the chosen teams plays --num-envs battles, A as team 0 against B
+    as team 1; writes RUN_DIR/league.csv (wins, losses, draws, win rate with its 95 %
+    interval) and RUN_DIR/league.png (the matchup matrix), shown by `qd report`.
+
+    Example: qd league runs/demo/evolve --top 10 --include-heuristic
+    """
+    from playstyle_eval.league import (
+        HEURISTIC, LEAGUE_FILE, LEAGUE_PNG, Participant, league_png, play_league, standings,
+        write_league,
+    )
+    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+    from qd_core.repertoire import RepertoireError
+    from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
+    from qmix_rl.fileio import atomic_write_bytes
+    from qmix_rl.sides import SideAdapter, SideError
+    from qmix_rl.env import TeamEnv
+
+    try:
+        cfg = LeagueConfig(num_envs=num_envs, seed=seed, pair_batch=pair_batch).validate()
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    rep = load_run_repertoire(run_dir)
+    out = Path(run_dir) / LEAGUE_FILE
+    if out.exists() and not overwrite:
+        raise CliError(f"{out} already exists; pass --overwrite to replace it")
+    chosen = choose_cells(rep, threshold, top, cells)
+    if len(chosen) < 2:
+        raise CliError(f"a league needs at least 2 elites; the selection has {len(chosen)} "
+                       f"(cell {chosen[0]}): widen it with --top K, --cells or a lower "
+                       f"--threshold")
+    tags = {}
+    if (Path(run_dir) / REEVALUATION_FILE).is_file():
+        try:
+            table = read_reevaluation(Path(run_dir) / REEVALUATION_FILE)
+            tags = {int(r["cell"]): str(r["tags"]) for r in table.to_dict("records")}
+        except RepertoireError:
+            pass  # labels only; the league does not need them
+    participants = [Participant(f"cell {c}", c, tags.get(c, "")) for c in chosen]
+    params = [rep.elite(c) for c in chosen]
+    try:
+        for ref in policy:
+            ckpt = load_policy_checkpoint(ref, scenario=rep.spec.scenario, network=rep.network)
+            participants.append(Participant(str(ref), None))
+            params.append(ckpt.params)
+        SideAdapter(TeamEnv(rep.spec.scenario).env._env)  # both teams alike?
+    except (CheckpointError, SideError) as e:
+        raise CliError(str(e)) from None
+    if len({p.name for p in participants}) < len(participants):
+        raise CliError("a team is named twice; give each --policy once")
+    if include_heuristic:
+        participants.append(Participant(HEURISTIC, None))
+        params.append(None)
+    pairs = len(participants) ** 2
+    with console.status(f"league: {len(participants)} teams, {pairs} ordered pairs x "
+                        f"{num_envs} battles (one compiled call)..."):
+        start = time.perf_counter()
+        table = play_league(params, participants, rep.spec, rep.network, cfg)
+        seconds = time.perf_counter() - start
+    write_league(table, out)
+    png = Path(run_dir) / LEAGUE_PNG
+    labels = {p.name: p.tags for p in participants}
+    atomic_write_bytes(png, league_png(
+        table, labels, f"League on {rep.spec.scenario}: {num_envs} battles per pair"))
+    console.print(f"{pairs * num_envs:,} battles in {seconds:.1f} s; written to {out} and {png}")
+    for s in standings(table):
+        console.print(f"  {s.name}: {100 * s.mean_win_rate:.0f}% over both sides; hardest "
+                      f"counter {s.hardest_counter} ({100 * s.counter_win_rate:.0f}%); beats "
+                      f"{', '.join(s.beats) or 'none'}")

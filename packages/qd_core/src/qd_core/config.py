@@ -1,0 +1,121 @@
+"""The configs of a MAP-Elites run: frozen dataclasses, passed into functions, never global.
+Every default of `qd evolve` is the one written here. This module imports no JAX, so the CLI
+can show the defaults in its help without loading it."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
+
+
+@dataclass(frozen=True)
+class EmitterConfig:
+    pg_offspring: int = 3
+    ga_offspring: int = 2
+    gradient_steps: int = 10
+    minibatch_episodes: int = 32
+    learning_rate: float = 5e-5
+    max_grad_norm: float = 10.0
+    tau: float = 0.1  # offspring = tau * trained + (1 - tau) * parent
+    buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
+    iso_sigma: float = 0.005
+    line_sigma: float = 0.05
+    # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
+    # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
+    # compiles its own gradient step.
+    pack_shares: tuple[float, ...] = (0.5, 0.625, 0.75)
+    train_matmul_dtype: str = "float32"  # see qmix_rl's PretrainConfig
+
+    def __post_init__(self):
+        object.__setattr__(self, "pack_shares", tuple(self.pack_shares))  # JSON gives lists
+
+    @property
+    def batch_size(self) -> int:
+        return self.pg_offspring + self.ga_offspring
+
+
+@dataclass(frozen=True)
+class EvolveConfig:
+    """One MAP-Elites run; defaults are the thesis' headline configuration."""
+
+    scenario: str = "2s3z"
+    total_steps: int = 100_000_000  # env steps = iterations x batch x num_envs x max_steps
+    num_envs: int = 16  # scoring envs per offspring, one episode each
+    random_init: int = 5  # random genotypes in the initial population (besides seeds)
+    seed: int = 0
+    checkpoint_every: int = 100  # iterations between saves of the full run state
+    chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    emitter: EmitterConfig = field(default_factory=EmitterConfig)
+    loss: QmixLossConfig = field(default_factory=QmixLossConfig)
+
+    def env_steps_per_iteration(self, max_steps: int) -> int:
+        # SPEC counts every scoring env as a full episode of max_steps steps.
+        return self.emitter.batch_size * self.num_envs * max_steps
+
+    def total_iterations(self, max_steps: int) -> int:
+        return self.total_steps // self.env_steps_per_iteration(max_steps)
+
+    def validate(self, max_steps: int = 100) -> None:
+        """Raise ValueError naming the bad setting and what would be valid."""
+        from qmix_rl.env import check_scenario
+
+        check_scenario(self.scenario)
+        e = self.emitter
+        for name, value in (("num_envs", self.num_envs), ("checkpoint_every", self.checkpoint_every),
+                            ("chunk_iterations", self.chunk_iterations),
+                            ("batch_size", e.batch_size), ("gradient_steps", e.gradient_steps),
+                            ("minibatch_episodes", e.minibatch_episodes),
+                            ("buffer_episodes", e.buffer_episodes)):
+            if value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value}")
+        if e.pg_offspring < 0 or e.ga_offspring < 0:
+            raise ValueError(
+                f"offspring counts cannot be negative (pg {e.pg_offspring}, ga {e.ga_offspring})"
+            )
+        if self.random_init < 0:
+            raise ValueError(f"random_init cannot be negative, got {self.random_init}")
+        if not 0 < e.tau <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {e.tau}")
+        check_matmul_dtype(e.train_matmul_dtype)
+        if not all(0 < s < 1 for s in e.pack_shares):
+            raise ValueError(f"pack_shares must lie in (0, 1), got {list(e.pack_shares)}")
+        if e.learning_rate <= 0 or e.iso_sigma < 0 or e.line_sigma < 0:
+            raise ValueError("learning_rate must be positive and the GA sigmas non-negative")
+        if e.pg_offspring and e.buffer_episodes < e.minibatch_episodes:
+            raise ValueError(
+                f"buffer_episodes ({e.buffer_episodes}) must hold at least one minibatch "
+                f"({e.minibatch_episodes} episodes)"
+            )
+        per_iteration = self.env_steps_per_iteration(max_steps)
+        if self.total_steps < per_iteration:
+            raise ValueError(
+                f"total_steps ({self.total_steps:,}) is less than one iteration "
+                f"(batch {e.batch_size} x {self.num_envs} envs x {max_steps} steps = "
+                f"{per_iteration:,})"
+            )
+        self.network.validate()
+
+    def resolved(self) -> "EvolveConfig":
+        """This config with "auto" settings replaced by what they mean on the machine running it."""
+        from qmix_rl.precision import resolve_matmul_dtype
+
+        dtype = resolve_matmul_dtype(self.emitter.train_matmul_dtype, self.network.hidden_size)
+        return replace(self, emitter=replace(self.emitter, train_matmul_dtype=dtype))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EvolveConfig":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown evolve settings: {sorted(unknown)}")
+        for name, kind in (("network", NetworkConfig), ("emitter", EmitterConfig),
+                           ("loss", QmixLossConfig)):
+            if name in d:
+                d[name] = kind(**d[name])
+        return cls(**d)
