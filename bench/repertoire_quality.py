@@ -28,7 +28,8 @@ from dataclasses import replace
 import jax
 import numpy as np
 
-from playstyle_eval.reevaluate import ReevaluationConfig, reevaluate
+from playstyle_eval.config import ReevaluationConfig
+from playstyle_eval.reevaluate import reevaluate
 from playstyle_eval.summary import summarize_repertoire
 from playstyle_eval.tags import TagThresholds
 from qd_core.config import EmitterConfig, EvolveConfig

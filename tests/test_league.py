@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from conftest import TINY_NET, tiny_config
 from playstyle_eval.league import (
-    DRAW, LOSS, WIN, Participant, league_table, standings, win_matrix,
+    DRAW, LOSS, WIN, Participant, league_table, side_check, standings, win_matrix,
 )
 from qd_cli.main import app
 
@@ -39,6 +39,10 @@ def test_a_hand_built_matchup_is_counted_right():
     assert low == 0.0 and 0.4 < high < 0.6  # Wilson at 0 of 4
     names, m = win_matrix(table)
     assert names == ["a", "b"] and m[1, 0] == 0.25
+    check = side_check(table)
+    assert check.self_play["a"][0] == pytest.approx(2 / 3)  # 2 wins, 1 loss, the draw left out
+    assert check.side_gap[("a", "b")] == pytest.approx(0.0 - 0.0)  # 0/4 as team 0, b lost 0/4
+    assert check.side_gap[("b", "a")] == pytest.approx(0.25 - 1.0)  # a lost all 4 to b
 
 
 def test_standings_find_the_counter_of_each_style():

@@ -152,6 +152,11 @@ chunk_iterations = 2
 all_cells = true
 num_envs = 16
 
+[league]
+top = 2
+include_heuristic = true
+num_envs = 4
+
 [render]
 top = 1
 
@@ -173,7 +178,7 @@ def pipeline(tmp_path_factory):
 
 def test_run_pipeline_end_to_end(pipeline):
     """pretrain -> seeds from it -> evolve seeded with both -> reevaluate every cell ->
-    render -> report."""
+    league -> render -> report."""
     preset, out, result = pipeline
     assert result.exit_code == 0, result.output
     assert (out / "pretrain" / "policy.safetensors").is_file()
@@ -190,7 +195,10 @@ def test_run_pipeline_end_to_end(pipeline):
     assert (table["episodes"] == 16).all()
     assert "strong cells (win rate >= 80%)" in " ".join(result.output.split())
     assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1
+    league = pd.read_csv(out / "evolve" / "league.csv")
+    assert len(league) == 9 and (league["episodes"] == 4).all()  # 2 elites + the heuristic
     page = (out / "report.html").read_text()
+    assert "hardest counter" in page
     # fitness and win-rate heat maps, curves, the seed's learning curve
     assert page.count("data:image/png;base64") >= 4
     assert "data:image/gif;base64" in page

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 from typing import List, Optional
@@ -66,7 +67,9 @@ def league(
     if (Path(run_dir) / REEVALUATION_FILE).is_file():
         try:
             table = read_reevaluation(Path(run_dir) / REEVALUATION_FILE)
-            tags = {int(r["cell"]): str(r["tags"]) for r in table.to_dict("records")}
+            # "Focus fire 92%; Flanking ranged unit 51%" -> "Focus fire, Flanking ranged unit"
+            tags = {int(r["cell"]): re.sub(r" \d+%", "", str(r["tags"])).replace(";", ",")
+                    for r in table.to_dict("records")}
         except RepertoireError:
             pass  # labels only; the league does not need them
     participants = [Participant(f"cell {c}", c, tags.get(c, "")) for c in chosen]

@@ -10,6 +10,9 @@ import typer
 from rich.table import Table
 
 from qd_cli.common import CliError, console
+from playstyle_eval.config import ReevaluationConfig
+
+_D = ReevaluationConfig()
 
 
 def parse_cells(text: Optional[str]) -> Optional[list[int]]:
@@ -59,11 +62,12 @@ def reevaluate(
     cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
     all_cells: bool = typer.Option(
         False, help="Instead: every filled cell (the whole repertoire)."),
-    num_envs: int = typer.Option(512, help="Fresh envs per elite, one episode each."),
-    seed: int = typer.Option(0, help="PRNG seed of the envs (the same for every elite)."),
+    num_envs: int = typer.Option(_D.num_envs, help="Fresh envs per elite, one episode each."),
+    seed: int = typer.Option(_D.seed, help="PRNG seed of the envs (the same for every elite)."),
     tags_config: Optional[Path] = typer.Option(
         None, help="TOML file with a [tags] table of playstyle thresholds."),
-    elite_batch: int = typer.Option(8, help="Elites vmapped together (memory vs speed)."),
+    elite_batch: int = typer.Option(_D.elite_batch,
+                                    help="Elites vmapped together (memory vs speed)."),
     overwrite: bool = typer.Option(False, help="Replace an existing reevaluation.csv."),
 ) -> None:
     """Re-evaluate elites over fresh envs; writes RUN_DIR/reevaluation.csv and
@@ -73,8 +77,7 @@ def reevaluate(
     Example: qd reevaluate runs/evo --all-cells --num-envs 512
     """
     from playstyle_eval.reevaluate import (
-        REEVALUATION_FILE, ReevaluationConfig, reevaluate as run_reevaluation,
-        write_reevaluation,
+        REEVALUATION_FILE, reevaluate as run_reevaluation, write_reevaluation,
     )
     from playstyle_eval.summary import (
         WIN_RATE_HEATMAP_FILE, summarize_repertoire, win_rate_heatmap_png,

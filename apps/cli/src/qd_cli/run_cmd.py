@@ -1,8 +1,9 @@
 """`qd run`: the whole job from a preset file, pretrain -> seeds -> evolve -> reevaluate ->
-render -> report, each stage being the ordinary `qd` command with the preset's options.
+league -> render -> report, each stage being the ordinary `qd` command with the preset's
+options.
 
 A preset is a TOML file with one table per stage ([pretrain], [seeds], [evolve], [reevaluate],
-[render]) whose keys are that command's long options (`total_steps = "5e5"` is
+[league], [render]) whose keys are that command's long options (`total_steps = "5e5"` is
 `--total-steps 5e5`), plus an optional [tags] table of playstyle thresholds. A stage whose
 table is absent is skipped, except that re-evaluation, rendering and the report always run
 after an evolve. Bundled presets live in `qd_cli/presets/`; `--show-preset` prints one.
@@ -28,7 +29,7 @@ import typer
 from qd_cli.common import CliError, console, flags_given, prepare_out_dir
 
 PRESET_DIR = Path(__file__).parent / "presets"
-STAGES = ("pretrain", "seeds", "evolve", "reevaluate", "render")
+STAGES = ("pretrain", "seeds", "evolve", "reevaluate", "league", "render")
 # Set by the pipeline itself: a preset giving them would fight over the run's layout.
 _MANAGED = {"out", "overwrite", "resume", "run_dir", "tags_config"}
 # In [evolve] seed_policy, these stand for this pipeline's pretrained policy and its seeds.
@@ -123,7 +124,7 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
         if (d / RUN_STATE_FILE).is_file():
             return ["--resume", str(d)], "resumes from its last checkpoint"
         return [*args, "--overwrite"], "starts over (it stopped before its first checkpoint)"
-    if stage in ("reevaluate", "render"):
+    if stage in ("reevaluate", "league", "render"):
         return [*args, "--overwrite"], "redone"
     return args, "redone"
 
@@ -141,8 +142,9 @@ def run(
                    "preset.toml: finished stages are kept, pretrain and evolve resume from "
                    "their last checkpoint."),
 ) -> None:
-    """Run the whole job: pretrain -> seeds -> evolve (seeded) -> reevaluate -> render ->
-    report; a stage whose table the preset lacks is skipped (evolve and later always run).
+    """Run the whole job: pretrain -> seeds -> evolve (seeded) -> reevaluate -> league ->
+    render -> report; a stage whose table the preset lacks is skipped (evolve, reevaluate,
+    render and report always run).
 
     Example: qd run --preset demo --out runs/demo
     """
@@ -196,6 +198,9 @@ def run(
     tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
     plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
         group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))
+    if "league" in data:
+        plan.append(("league", [str(evolve_dir)] + stage_args(
+            group, "league", data["league"], preset_path)))
     plan.append(("render", [str(evolve_dir)] + stage_args(
         group, "render", data.get("render", {}), preset_path)))
     plan.append(("report", [str(evolve_dir), "--out", str(out / "report.html")]))

@@ -6,6 +6,24 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+def _check_counts(cfg, *names: str):
+    """Raise ValueError naming the first of `names` that is not a positive count."""
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    return cfg
+
+
+@dataclass(frozen=True)
+class ReevaluationConfig:
+    num_envs: int = 512
+    seed: int = 0
+    elite_batch: int = 8  # elites per vmapped batch: bounds the memory of the unit traces
+
+    def validate(self) -> "ReevaluationConfig":
+        return _check_counts(self, "num_envs", "elite_batch")
+
+
 @dataclass(frozen=True)
 class LeagueConfig:
     num_envs: int = 256
@@ -13,8 +31,4 @@ class LeagueConfig:
     pair_batch: int = 16  # pairs per vmapped batch: bounds the memory of one batch's envs
 
     def validate(self) -> "LeagueConfig":
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
-        if self.pair_batch < 1:
-            raise ValueError(f"pair_batch must be >= 1, got {self.pair_batch}")
-        return self
+        return _check_counts(self, "num_envs", "pair_batch")

@@ -249,6 +249,31 @@ def league_png(table: pd.DataFrame, labels: dict[str, str], title: str) -> bytes
     ax.set_xlabel("team 1 (column)")
     ax.set_ylabel("team 0 (row)")
     ax.set_title(title, fontsize=10)
-    fig.colorbar(image, ax=ax, label="row's win rate (%)", fraction=0.046)
+    fig.colorbar(image, ax=ax, label="row's win rate (the numbers: in %)", fraction=0.046)
     fig.tight_layout()
     return figure_png(fig)
+
+
+@dataclass(frozen=True)
+class SideCheck:
+    """How alike the two sides play, from a league table: where the side adapter is right,
+    a team against itself wins about half its decided games, and a team wins as often as
+    team 1 as it does as team 0 against the same opponent."""
+
+    self_play: dict[str, tuple[float, float, float]]  # team: (decided win share, 95 % low, high)
+    side_gap: dict[tuple[str, str], float]  # (A, B): A's win rate as team 0 - as team 1 vs B
+
+
+def side_check(table: pd.DataFrame) -> SideCheck:
+    by_pair = {(r.row, r.column): r for r in table.itertuples()}
+    names, _ = win_matrix(table)
+    self_play = {}
+    for a in names:
+        r = by_pair[(a, a)]
+        decided = r.wins + r.losses
+        low, high = wilson_interval(r.wins, decided)
+        self_play[a] = (r.wins / max(decided, 1), low, high)
+    gap = {(a, b): by_pair[(a, b)].wins / by_pair[(a, b)].episodes
+           - by_pair[(b, a)].losses / by_pair[(b, a)].episodes
+           for a in names for b in names if a != b}
+    return SideCheck(self_play, gap)

@@ -9,7 +9,6 @@ through the shared greedy rollout and tagged at once, so only one batch's unit t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Optional, Sequence
@@ -19,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from playstyle_eval.config import ReevaluationConfig
 from playstyle_eval.tags import (
     TAG_NAMES, TagThresholds, UnitTable, describe_tags, tag_episodes,
 )
@@ -65,20 +65,6 @@ def select_elites(rep: Repertoire, threshold: Optional[float] = 2.0,
             f"lower --threshold or use --top K"
         )
     return chosen
-
-
-@dataclass(frozen=True)
-class ReevaluationConfig:
-    num_envs: int = 512
-    seed: int = 0
-    elite_batch: int = 8  # elites per vmapped batch: bounds the memory of the unit traces
-
-    def validate(self) -> "ReevaluationConfig":
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
-        if self.elite_batch < 1:
-            raise ValueError(f"elite_batch must be >= 1, got {self.elite_batch}")
-        return self
 
 
 def reevaluation_key(seed: int) -> jax.Array:
