@@ -212,10 +212,12 @@ def test_a_damaged_run_state_or_repertoire_is_refused(uninterrupted, tmp_path):
         raw = bytearray((copy / name).read_bytes())
         raw[len(raw) * 3 // 4] ^= 0x01
         (copy / name).write_bytes(bytes(raw))
-        with pytest.raises(RepertoireError, match="do not match the checksum"):
-            if name.startswith("run_state"):
+        if name.startswith("run_state"):  # and the intact repertoire is named as what is left
+            with pytest.raises(RepertoireError, match="do not match the checksum.*repertoire "
+                                                      "of the last checkpoint.*is intact"):
                 run_evolution(CFG, copy, resume=True)
-            else:
+        else:
+            with pytest.raises(RepertoireError, match="do not match the checksum"):
                 load_repertoire(copy)
 
 

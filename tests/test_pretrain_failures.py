@@ -2,6 +2,7 @@
 interrupted run resumes to the same result as an uninterrupted one."""
 
 import json
+import shutil
 
 import jax.numpy as jnp
 import pytest
@@ -64,6 +65,14 @@ def test_an_interrupted_and_resumed_run_ends_like_an_uninterrupted_one(
     monkeypatch.undo()
     assert (tmp_path / TRAIN_STATE_FILE).is_file()
     assert len(strip_wall_time(tmp_path)) == 1 + 2  # header, tests at 0 and 3
+    damaged = tmp_path.parent / f"{tmp_path.name}_damaged"
+    shutil.copytree(tmp_path, damaged)
+    raw = bytearray((damaged / TRAIN_STATE_FILE).read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    (damaged / TRAIN_STATE_FILE).write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="cannot resume.*do not match the checksum.*"
+                                              "policy of the last test.*is intact"):
+        run_pretraining(read_run_config(damaged), damaged, resume=True)
     summary = run_pretraining(read_run_config(tmp_path), tmp_path, resume=True)
     assert summary["env_steps"] == tiny_config().num_updates * tiny_config().steps_per_update
     want, got = (params_to_tensors(load_policy_checkpoint(d / POLICY_FILE).params)

@@ -27,8 +27,8 @@ from qd_core.config import EvolveConfig
 from qd_core.evolve import METRIC_NAMES, compile_chunks, initial_population, make_evolution
 from qd_core.plots import plot_curves, plot_heatmap
 from qd_core.repertoire import (
-    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_run_state, read_run_state_info,
-    save_repertoire, save_run_state,
+    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_repertoire, load_run_state,
+    read_run_state_info, save_repertoire, save_run_state,
 )
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, policy_files
 from qmix_rl.fileio import atomic_write_csv, atomic_write_text
@@ -84,6 +84,16 @@ def write_metrics(out: Path, rows: list[dict]) -> None:
     atomic_write_csv(out / "metrics.csv", METRICS_COLUMNS, rows)
 
 
+def _fallback(out: Path) -> str:
+    """What is left to use when the run state cannot be: the last repertoire, if intact."""
+    try:
+        load_repertoire(out)
+    except RepertoireError:
+        return "No intact repertoire is left in the run either; start again with --overwrite."
+    return (f"The repertoire of the last checkpoint, {out / REPERTOIRE_FILE}, is intact: "
+            f"re-evaluate or export its elites, or start the run again with --overwrite.")
+
+
 def run_evolution(
     cfg: EvolveConfig,
     out: Path,
@@ -113,7 +123,10 @@ def run_evolution(
         if read_run_state_info(out / RUN_STATE_FILE)["iteration"] < total:
             run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
         template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
-        state, info = load_run_state(out / RUN_STATE_FILE, template)
+        try:
+            state, info = load_run_state(out / RUN_STATE_FILE, template)
+        except RepertoireError as e:
+            raise RepertoireError(f"cannot resume: {e}. {_fallback(out)}") from None
         repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))
         iteration, rows, wall_offset = info["iteration"], info["metrics"], info["wall_time"]
         seed_refs = info.get("seed_policies", [])

@@ -27,7 +27,8 @@ import jax
 import numpy as np
 
 from qmix_rl.checkpoint import (
-    CheckpointError, load_state, read_state_info, save_policy, save_state,
+    CheckpointError, load_policy_checkpoint, load_state, read_state_info, save_policy,
+    save_state,
 )
 from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from qmix_rl.config import PretrainConfig
@@ -110,6 +111,16 @@ def check_resumable(out: Path) -> Path:
     return path
 
 
+def _fallback(out: Path) -> str:
+    """What is left to use when the train state cannot be: the last good policy, if intact."""
+    try:
+        load_policy_checkpoint(Path(out) / POLICY_FILE)
+    except CheckpointError:
+        return "No intact policy is left in the run either; start again with --overwrite."
+    return (f"The policy of the last test, {Path(out) / POLICY_FILE}, is intact: use it "
+            f"(e.g. as --seed-policy), or start the run again with --overwrite.")
+
+
 def run_pretraining(
     cfg: PretrainConfig,
     out: Path,
@@ -145,7 +156,11 @@ def run_pretraining(
                 f"holds; was config.json edited? Start a new run instead")
     run_updates = compile_updates(trainer, template)  # before the replay buffer exists
     if resume:
-        state, info = load_state(state_path, template, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
+        try:
+            state, info = load_state(state_path, template, TRAIN_STATE_FORMAT,
+                                     TRAIN_STATE_VERSION)
+        except CheckpointError as e:
+            raise CheckpointError(f"cannot resume: {e}. {_fallback(out)}") from None
         rows, done_updates, wall_offset = info["rows"], info["done_updates"], info["wall_time"]
     else:
         atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")

@@ -1,0 +1,55 @@
+"""Each CLI option shows the default of the config field it sets: one place per default."""
+
+import pytest
+import typer
+
+from playstyle_eval.config import LeagueConfig, ReevaluationConfig
+from qd_cli.common import parse_count
+from qd_cli.main import app
+from qd_core.config import EmitterConfig, EvolveConfig
+from qmix_rl.config import PretrainConfig, SeedsConfig, seed_pretrain_defaults
+
+EVOLVE, EMIT, PRE = EvolveConfig(), EmitterConfig(), PretrainConfig()
+SEEDS, SEED_TRAIN = SeedsConfig(), seed_pretrain_defaults()
+
+CASES = {
+    "pretrain": {
+        "scenario": PRE.scenario, "total_steps": PRE.total_steps, "num_envs": PRE.num_envs,
+        "hidden_size": PRE.network.hidden_size, "gradient_steps": PRE.gradient_steps,
+        "learning_rate": PRE.learning_rate, "buffer_size": PRE.buffer_size,
+        "target_update": PRE.target_update, "matmul_dtype": PRE.train_matmul_dtype,
+        "seed": PRE.seed, "test_every": PRE.test_every, "test_envs": PRE.test_envs,
+    },
+    "evolve": {
+        "scenario": EVOLVE.scenario, "total_steps": EVOLVE.total_steps,
+        "num_envs": EVOLVE.num_envs, "batch_size": EMIT.batch_size,
+        "pg_offspring": EMIT.pg_offspring, "iso_sigma": EMIT.iso_sigma,
+        "line_sigma": EMIT.line_sigma, "random_init": EVOLVE.random_init,
+        "gradient_steps": EMIT.gradient_steps, "minibatch_episodes": EMIT.minibatch_episodes,
+        "buffer_episodes": EMIT.buffer_episodes, "learning_rate": EMIT.learning_rate,
+        "packing": bool(EMIT.pack_shares), "matmul_dtype": EMIT.train_matmul_dtype,
+        "seed": EVOLVE.seed, "checkpoint_every": EVOLVE.checkpoint_every,
+        "chunk_iterations": EVOLVE.chunk_iterations,
+    },
+    "seeds": {
+        "init_policy": SEEDS.init_policy, "weight": SEEDS.weight,
+        "total_steps": SEED_TRAIN.total_steps, "num_envs": SEED_TRAIN.num_envs,
+        "gradient_steps": SEED_TRAIN.gradient_steps, "learning_rate": SEED_TRAIN.learning_rate,
+        "buffer_size": SEED_TRAIN.buffer_size, "test_envs": SEED_TRAIN.test_envs,
+        "seed": SEED_TRAIN.seed,
+    },
+    "reevaluate": {"num_envs": ReevaluationConfig().num_envs, "seed": ReevaluationConfig().seed,
+                   "elite_batch": ReevaluationConfig().elite_batch},
+    "league": {"num_envs": LeagueConfig().num_envs, "seed": LeagueConfig().seed,
+               "pair_batch": LeagueConfig().pair_batch},
+}
+
+
+@pytest.mark.parametrize("command", sorted(CASES))
+def test_cli_defaults_are_the_config_defaults(command):
+    params = {p.name: p for p in typer.main.get_command(app).commands[command].params}
+    for name, want in CASES[command].items():
+        got = params[name].default
+        if name == "total_steps":  # a count option takes text such as "1e7"
+            got = parse_count(got, name)
+        assert got == want, (command, name, got, want)
