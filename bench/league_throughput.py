@@ -63,10 +63,10 @@ def main() -> None:
     a = ap.parse_args()
     params, names, spec, network = (run_teams(a.run_dir, a.teams) if a.run_dir
                                     else bundled_teams(a.teams))
-    participants = [Participant(n, None) for n in names]
+    participants = [Participant(n) for n in names]
     if a.include_heuristic:
         params.append(None)
-        participants.append(Participant("heuristic", None))
+        participants.append(Participant("heuristic"))
     battles = len(participants) ** 2 * a.num_envs
     print(f"{len(participants)} teams, {len(participants) ** 2} ordered pairs x {a.num_envs} "
           f"battles = {battles:,}, pair batch {a.pair_batch}, hidden {network.hidden_size}, "

@@ -28,7 +28,7 @@ def invoke(*args):
 
 
 def test_a_hand_built_matchup_is_counted_right():
-    teams = [Participant("a", 1), Participant("b", 2)]
+    teams = [Participant("a"), Participant("b")]
     outcomes = np.array([[WIN, WIN, LOSS, DRAW], [LOSS, LOSS, LOSS, LOSS],
                          [WIN, DRAW, DRAW, DRAW], [WIN, LOSS, WIN, LOSS]], np.int8)
     table = league_table(outcomes, teams, [0, 0, 1, 1], [0, 1, 0, 1])

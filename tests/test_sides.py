@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qmix_rl.env import TeamEnv
+from qmix_rl.env import make_two_sided_smax
 from qmix_rl.sides import SideAdapter, SideError, check_mirrored
 
 
 @pytest.fixture(scope="module")
 def smax():
-    return TeamEnv("2s3z").env._env  # the base SMAX under the heuristic-enemy wrapper
+    return make_two_sided_smax("2s3z")
 
 
 def battle_state(smax, seed):
@@ -82,4 +82,4 @@ def test_adapted_actions_do_in_the_world_what_team_0_does_in_the_mirror(smax):
 
 def test_a_scenario_with_unlike_teams_is_refused():
     with pytest.raises(SideError, match="differ in size"):
-        check_mirrored(TeamEnv("5m_vs_6m").env._env)
+        check_mirrored(make_two_sided_smax("5m_vs_6m"))

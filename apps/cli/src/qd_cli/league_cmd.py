@@ -47,8 +47,8 @@ def league(
     from qd_core.repertoire import RepertoireError
     from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
     from qmix_rl.fileio import atomic_write_bytes
-    from qmix_rl.sides import SideAdapter, SideError
-    from qmix_rl.env import TeamEnv
+    from qmix_rl.env import make_two_sided_smax
+    from qmix_rl.sides import SideError, check_mirrored
 
     try:
         cfg = LeagueConfig(num_envs=num_envs, seed=seed, pair_batch=pair_batch).validate()
@@ -72,20 +72,20 @@ def league(
                     for r in table.to_dict("records")}
         except RepertoireError:
             pass  # labels only; the league does not need them
-    participants = [Participant(f"cell {c}", c, tags.get(c, "")) for c in chosen]
+    participants = [Participant(f"cell {c}", tags.get(c, "")) for c in chosen]
     params = [rep.elite(c) for c in chosen]
     try:
         for ref in policy:
             ckpt = load_policy_checkpoint(ref, scenario=rep.spec.scenario, network=rep.network)
-            participants.append(Participant(str(ref), None))
+            participants.append(Participant(str(ref)))
             params.append(ckpt.params)
-        SideAdapter(TeamEnv(rep.spec.scenario).env._env)  # both teams alike?
+        check_mirrored(make_two_sided_smax(rep.spec.scenario))  # both teams alike?
     except (CheckpointError, SideError) as e:
         raise CliError(str(e)) from None
     if len({p.name for p in participants}) < len(participants):
         raise CliError("a team is named twice; give each --policy once")
     if include_heuristic:
-        participants.append(Participant(HEURISTIC, None))
+        participants.append(Participant(HEURISTIC))
         params.append(None)
     pairs = len(participants) ** 2
     with console.status(f"league: {len(participants)} teams, {pairs} ordered pairs x "

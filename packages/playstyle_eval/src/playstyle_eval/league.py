@@ -28,6 +28,7 @@ from jaxmarl.environments.smax.heuristic_enemy import (
 
 from playstyle_eval.config import LeagueConfig
 from playstyle_eval.reevaluate import wilson_interval
+from qd_core.repertoire import RepertoireError
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import ENV_KWARGS, TeamEnv, TeamSpec, make_two_sided_smax
 from qmix_rl.fileio import atomic_write_csv
@@ -126,9 +127,8 @@ def make_league(spec: TeamSpec, network: NetworkConfig, num_envs: int, pair_batc
 
 @dataclass(frozen=True)
 class Participant:
-    name: str  # "cell 32" or "heuristic"
-    cell: Optional[int]  # None for the heuristic
-    tags: str = ""
+    name: str  # "cell 32", a policy file, or "heuristic"
+    tags: str = ""  # for the matrix's labels
 
 
 def league_table(outcomes: np.ndarray, participants: Sequence[Participant],
@@ -152,7 +152,10 @@ def play_league(params: Sequence[Optional[TeamParams]], participants: Sequence[P
                 cfg: LeagueConfig = LeagueConfig()) -> pd.DataFrame:
     """Every ordered pair of `participants` (params None: the heuristic) plays; the table."""
     cfg.validate()
-    real = next(p for p in params if p is not None)
+    real = next((p for p in params if p is not None), None)
+    if real is None or len(params) != len(participants):
+        raise ValueError("a league needs one params entry per participant, at least one of "
+                         "them a policy (None stands for the heuristic)")
     filled = [p if p is not None else jax.tree.map(jnp.zeros_like, real) for p in params]
     stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
                            *filled)
@@ -172,8 +175,6 @@ def write_league(table: pd.DataFrame, path: Path) -> Path:
 
 
 def read_league(path: Path) -> pd.DataFrame:
-    from qd_core.repertoire import RepertoireError
-
     try:
         table = pd.read_csv(path, keep_default_na=False)
     except (OSError, ValueError) as e:

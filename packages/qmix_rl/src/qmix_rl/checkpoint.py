@@ -147,7 +147,8 @@ def load_policy_checkpoint(
         tensors, meta = load_safetensors(path, "policy checkpoint")
     except FileFormatError as e:
         raise CheckpointError(
-            f"{e}. Re-create it with `qd pretrain` or pass another checkpoint.") from None
+            f"{e}. Make it again (`qd pretrain`, `qd export-elite`) or pass another "
+            f"checkpoint") from None
     if meta.get("format") != FORMAT:
         raise CheckpointError(
             f"{str(path)!r} is not a qmix_rl policy checkpoint (format {meta.get('format')!r})"

@@ -159,19 +159,22 @@ class SafetensorsReader:
 
     def __init__(self, path: Path, what: str = "file"):
         self.path, self.what = Path(path), what
-        self.metadata = read_metadata(self.path, what)
-        if DIGEST_KEY not in self.metadata:
-            raise FileFormatError(
-                f"{str(self.path)!r} carries no checksum, so its contents cannot be trusted; "
-                f"it was written by an older version or by another tool. Re-create it.")
         self._digests: dict[str, bytes] = {}
 
     def __enter__(self) -> "SafetensorsReader":
+        if not self.path.is_file():
+            raise FileFormatError(f"{self.what} {str(self.path)!r} does not exist")
         try:
             self._file = safe_open(str(self.path), framework="numpy").__enter__()
             self.names = list(self._file.keys())
+            self.metadata = self._file.metadata() or {}
         except (SafetensorError, OSError, ValueError, UnicodeDecodeError) as e:
             raise _damaged(self.path, self.what, e) from None
+        if DIGEST_KEY not in self.metadata:
+            self._file.__exit__(None, None, None)
+            raise FileFormatError(
+                f"{str(self.path)!r} carries no checksum, so its contents cannot be trusted; "
+                f"it was written by an older version or by another tool. Re-create it")
         return self
 
     def __exit__(self, *exc) -> None:
@@ -191,7 +194,7 @@ class SafetensorsReader:
         if file_digest(self.metadata, self._digests.items()) != self.metadata[DIGEST_KEY]:
             raise FileFormatError(
                 f"{str(self.path)!r} is damaged: its contents do not match the checksum it was "
-                f"written with (a changed or corrupted byte). Re-create or re-copy the file.")
+                f"written with (a changed or corrupted byte); re-create or re-copy it")
 
 
 def load_safetensors(path: Path, what: str = "file") -> tuple[dict[str, np.ndarray], dict[str, str]]:

@@ -43,7 +43,7 @@ class Policy:
         if team == 0:
             self.agents = self.team_env.agents
         else:
-            self._adapter = SideAdapter(self.team_env.env._env)
+            self._adapter = SideAdapter(make_two_sided_smax(self.scenario))
             self.agents = [f"enemy_{i}" for i in range(self.team_env.num_agents)]
 
     def make_env(self):
