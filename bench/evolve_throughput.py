@@ -141,7 +141,7 @@ def main() -> None:
     # Where the time goes: the PG offspring alone, and scoring the whole batch alone.
     pg_state = emitter_state.emitter_states[0]
     example = jax.tree.map(lambda x: x[0], pg_state.buffer.data)
-    pg = QmixPGEmitter(cfg.emitter, ev.nets, cfg.loss, example)
+    pg = QmixPGEmitter(cfg.emitter, ev.nets, cfg.loss, example, ev.mesh)
     t_pg = timed_in_one_call(pg.emit, (repertoire, pg_state), key)
     batch = jax.tree.map(lambda x: x[: cfg.emitter.batch_size], repertoire.genotypes)
     t_score = timed_in_one_call(ev.score, (batch,), key)

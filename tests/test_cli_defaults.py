@@ -17,6 +17,7 @@ CASES = {
         "scenario": PRE.scenario, "total_steps": PRE.total_steps, "num_envs": PRE.num_envs,
         "hidden_size": PRE.network.hidden_size, "gradient_steps": PRE.gradient_steps,
         "learning_rate": PRE.learning_rate, "buffer_size": PRE.buffer_size,
+        "batch_size": PRE.batch_size, "learning_starts": PRE.learning_starts,
         "target_update": PRE.target_update, "matmul_dtype": PRE.train_matmul_dtype,
         "seed": PRE.seed, "test_every": PRE.test_every, "test_envs": PRE.test_envs,
     },
@@ -33,6 +34,7 @@ CASES = {
     },
     "seeds": {
         "init_policy": SEEDS.init_policy, "weight": SEEDS.weight,
+        "spread_weight": SEEDS.spread_weight,
         "total_steps": SEED_TRAIN.total_steps, "num_envs": SEED_TRAIN.num_envs,
         "gradient_steps": SEED_TRAIN.gradient_steps, "learning_rate": SEED_TRAIN.learning_rate,
         "buffer_size": SEED_TRAIN.buffer_size, "test_envs": SEED_TRAIN.test_envs,

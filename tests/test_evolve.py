@@ -19,6 +19,7 @@ from conftest import TINY_NET
 from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import QmixPGEmitter, ga_variation
 from qd_core.evolve import initial_population, make_evolution
+from qmix_rl.devices import make_mesh
 from qd_core.grid import cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
@@ -84,7 +85,8 @@ def test_pg_emitter_lowers_the_qmix_loss_against_its_parent(started, tiny_nets, 
     segments = jax.tree.map(lambda x: x[rewarded], data)
     buffer = add(init_buffer(jax.tree.map(lambda x: x[0], segments), 16), segments)
     cfg = CFG.emitter
-    emitter = QmixPGEmitter(cfg, tiny_nets, CFG.loss, jax.tree.map(lambda x: x[0], buffer.data))
+    emitter = QmixPGEmitter(cfg, tiny_nets, CFG.loss, jax.tree.map(lambda x: x[0], buffer.data),
+                            make_mesh(1))
     key = jax.random.PRNGKey(3)
     child = jax.jit(emitter.improve)(seed, buffer, key)
     # The first of the minibatches the emitter drew with this key.

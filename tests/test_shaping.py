@@ -13,7 +13,7 @@ from qmix_rl.networks import TeamNetworks
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
 from qmix_rl.config import SeedsConfig
 from qmix_rl.shaping import (
-    ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_movement_share,
+    ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
 )
 
 
@@ -40,11 +40,33 @@ def test_step_share_and_bonus_on_a_hand_made_step(shaped_env):
     assert float(behaviour_bonus(smax, stopped, jnp.float32(1.0), jnp.float32(1.0), n)) == 0.0
 
 
+def test_the_spread_term_measures_the_alive_allies_after_the_step(shaped_env):
+    _, _, _, state = shaped_env.reset(jax.random.PRNGKey(0))
+    smax = state.smax
+    n = shaped_env.num_agents
+    # Allies 0, 1, 2 alive at (0, 0), (4, 0), (0, 3): pair distances 4, 3, 5, mean 4 -> 0.5.
+    positions = smax.state.unit_positions.at[:3].set(jnp.array([[0., 0.], [4., 0.], [0., 3.]]))
+    alive = smax.state.unit_alive.at[:n].set(jnp.array([True, True, True, False, False]))
+    after = smax.replace(state=smax.state.replace(unit_positions=positions, unit_alive=alive))
+    spread, has_pair = step_ally_spread(after, n)
+    assert bool(has_pair)
+    np.testing.assert_allclose(float(spread), 0.5, rtol=1e-5)
+    stopped = jnp.full((n,), STOP_ACTION)  # no movement term: the bonus is the spread term
+    bonus = behaviour_bonus(smax, stopped, jnp.float32(0.0), jnp.float32(1.0), n,
+                            spread_target=jnp.float32(0.2), spread_weight=jnp.float32(0.3),
+                            next_smax_state=after)
+    np.testing.assert_allclose(float(bonus), -0.3 * (0.5 - 0.2), rtol=1e-5)
+    lone = after.replace(state=after.state.replace(unit_alive=alive.at[1:n].set(False)))
+    assert not bool(step_ally_spread(lone, n)[1])  # one ally alive: no spread, no term
+    assert float(behaviour_bonus(smax, stopped, 0.0, 1.0, n, 0.2, 0.3, lone)) == 0.0
+
+
 def test_targets_survive_the_batched_auto_reset(shaped_env):
     envs = 4
     _, _, avail, states = jax.vmap(shaped_env.reset)(jax.random.split(jax.random.PRNGKey(1), envs))
     targets = jnp.linspace(0, 1, envs)
-    states = states._replace(target=targets, weight=jnp.ones(envs))
+    states = states._replace(target=targets, weight=jnp.ones(envs),
+                             spread_target=targets[::-1], spread_weight=jnp.ones(envs))
     step = jax.jit(shaped_env.step_batch_auto_reset)
     ended = np.zeros(envs, bool)
     key = jax.random.PRNGKey(2)
@@ -54,6 +76,8 @@ def test_targets_survive_the_batched_auto_reset(shaped_env):
         _, _, avail, states, reward, done = step(jax.random.split(k_env, envs), states, actions)
         ended |= np.asarray(done)
         np.testing.assert_array_equal(np.asarray(states.target), np.asarray(targets))
+        np.testing.assert_array_equal(np.asarray(states.spread_target),
+                                      np.asarray(targets[::-1]))
     assert ended.any(), "no episode ended: the test would not exercise a reset"
 
 
@@ -78,3 +102,23 @@ def test_shaping_moves_the_movement_share_toward_each_target(team_env):
     low, high = after[:, 0]
     assert high > low + 0.2, after
     assert low < before[0, 0] - 0.2, (before, after)
+
+
+def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
+    """Two seeds of one tiny team with the same movement target and spread targets 0 and 1:
+    after a short training, on the same evaluation keys, the high target's seed spreads its
+    allies clearly wider than the low one's."""
+    cfg = SeedsConfig(
+        targets=(0.5, 0.5), weight=0.01, spread_targets=(0.0, 1.0), spread_weight=1.0,
+        train=tiny_config(num_envs=8, buffer_size=128, batch_size=16, eps_start=0.3,
+                          eps_decay=0.3, total_steps=8 * 32 * 40, test_envs=32))
+    nets = TeamNetworks(team_env.spec, TINY_NET)
+    params = nets.init(jax.random.PRNGKey(4))
+    trainer = make_seed_trainer(cfg, nets)
+    states = trainer.init(jax.random.PRNGKey(0), params)
+    key = jax.random.PRNGKey(9)
+    states, loss = trainer.run_updates(states, trainer.num_updates)
+    assert np.isfinite(np.asarray(loss)).all()
+    _, after = jax.device_get(trainer.evaluate(states.params, key))
+    low, high = after[:, 1]
+    assert high > low + 0.1, after

@@ -83,3 +83,46 @@ def discard_unstarted_run(out: Path, written: tuple[str, ...]) -> bool:
     except OSError:
         return False
     return True
+
+
+# Where `qd pretrain` and `qd evolve` run: options shared by both, free on --resume (the
+# device count changes where the work runs, not what it computes).
+DEVICE_OPTIONS = ("devices", "coordinator", "num_processes", "process_id")
+
+
+def devices_option():
+    return typer.Option(None, help="Local devices to split the batch over (default: all). "
+                                   "The batch sizes must be multiples of it.")
+
+
+def coordinator_option():
+    return typer.Option(None, help="host:port of process 0 of a multi-host run "
+                                   "(default: JAX_COORDINATOR_ADDRESS, or one process).")
+
+
+def num_processes_option():
+    return typer.Option(None, help="Processes of a multi-host run, one per host "
+                                   "(default: JAX_NUM_PROCESSES).")
+
+
+def process_id_option():
+    return typer.Option(None, help="This process's index in a multi-host run; only process 0 "
+                                   "writes (default: JAX_PROCESS_ID).")
+
+
+def open_devices(devices, coordinator, num_processes, process_id):
+    """Join a multi-host run if one is set up, then the mesh to run on; CliError if neither
+    can be had."""
+    from qmix_rl.devices import DeviceError, initialize_distributed, make_mesh
+
+    try:
+        initialize_distributed(coordinator, num_processes, process_id)
+        return make_mesh(devices)
+    except DeviceError as e:
+        raise CliError(str(e)) from None
+
+
+def describe_mesh(mesh) -> str:
+    from qmix_rl.devices import describe
+
+    return describe(mesh)

@@ -11,6 +11,8 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
+    DEVICE_OPTIONS, coordinator_option, describe_mesh, devices_option, num_processes_option,
+    open_devices, process_id_option,
     CliError, console, discard_unstarted_run, flags_given, format_count, on_command_line,
     parse_count, prepare_out_dir,
 )
@@ -20,7 +22,7 @@ from qmix_rl.config import NetworkConfig
 # Defaults live in the config dataclasses; the options only show them.
 _D, _E, _N = EvolveConfig(), EmitterConfig(), NetworkConfig()
 # On --resume the run's own config.json fixes every option but these.
-_FREE_ON_RESUME = ("total_steps", "resume")
+_FREE_ON_RESUME = ("total_steps", "resume", *DEVICE_OPTIONS)
 
 
 def evolve(
@@ -69,6 +71,10 @@ def evolve(
     out: Path = typer.Option(Path("runs/evolve"), help="Run directory to write."),
     resume: Optional[Path] = typer.Option(None, help="Continue the run in this directory."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+    devices: Optional[int] = devices_option(),
+    coordinator: Optional[str] = coordinator_option(),
+    num_processes: Optional[int] = num_processes_option(),
+    process_id: Optional[int] = process_id_option(),
 ) -> None:
     """Fill a 10x10 grid of (movement share, ally spread) with strong QMIX teams.
 
@@ -77,6 +83,10 @@ def evolve(
 
     Example: qd evolve --seed-policy builtin:2s3z --total-steps 2e6 --out runs/evo
     """
+    # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
+    # import does).
+    mesh = open_devices(devices, coordinator, num_processes, process_id)
+    from qmix_rl.devices import DeviceError, check_divides, is_writer
     from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
     from qd_core.run import CONFIG_FILE, load_seed_policies, read_run_config, run_evolution
     from qmix_rl.checkpoint import CheckpointError
@@ -133,13 +143,15 @@ def evolve(
                                "or a --seed-policy")
             seed_refs = list(seed_policy)
         cfg.validate()
-    except UnknownScenarioError as e:
+        check_divides(mesh, **{"--batch-size": cfg.emitter.batch_size,
+                               "--pg-offspring": cfg.emitter.pg_offspring})
+    except (UnknownScenarioError, DeviceError) as e:
         raise CliError(str(e)) from None
     except (CheckpointError, RepertoireError) as e:
         raise CliError(str(e)) from None
     except ValueError as e:
         raise CliError(f"bad option: {e}") from None
-    if resume is None:
+    if resume is None and is_writer():  # the other processes of a run write nothing
         out = prepare_out_dir(out, overwrite)
 
     per_iteration = cfg.env_steps_per_iteration(100)
@@ -148,7 +160,8 @@ def evolve(
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
         f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
         f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG), hidden "
-        f"{cfg.network.hidden_size}, seeds: {', '.join(seed_refs) or 'none'}; writing to {out}"
+        f"{cfg.network.hidden_size}, seeds: {', '.join(seed_refs) or 'none'}, on "
+        f"{describe_mesh(mesh)}; writing to {out}"
     )
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
@@ -174,7 +187,7 @@ def evolve(
 
         try:
             summary = run_evolution(cfg, out, seeds, seed_refs, on_progress,
-                                    resume=resume is not None)
+                                    resume=resume is not None, mesh=mesh)
         except RepertoireError as e:
             raise CliError(str(e)) from None
         except KeyboardInterrupt:

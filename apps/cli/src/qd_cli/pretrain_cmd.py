@@ -9,6 +9,8 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
+    DEVICE_OPTIONS, coordinator_option, describe_mesh, devices_option, num_processes_option,
+    open_devices, process_id_option,
     CliError, console, discard_unstarted_run, flags_given, format_count, parse_count,
     prepare_out_dir,
 )
@@ -29,6 +31,10 @@ def pretrain(
     gradient_steps: int = typer.Option(
         _D.gradient_steps, help="Gradient steps per update (JaxMARL epochs)."),
     learning_rate: float = typer.Option(_D.learning_rate, help="RAdam learning rate."),
+    batch_size: int = typer.Option(
+        _D.batch_size, help=f"Segments of {_D.rollout_steps} steps per minibatch."),
+    learning_starts: int = typer.Option(
+        _D.learning_starts, help="Env steps collected before the first gradient step."),
     buffer_size: int = typer.Option(
         _D.buffer_size, help=f"Replay capacity in {_D.rollout_steps}-step segments."),
     target_update: str = typer.Option(
@@ -45,7 +51,12 @@ def pretrain(
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
     resume: Optional[Path] = typer.Option(
         None, help="Continue the unfinished run in this directory from its last saved test, with "
-                   "the run's own config (no other option may be given)."),
+                   "the run's own config (no other option but the device options may be "
+                   "given)."),
+    devices: Optional[int] = devices_option(),
+    coordinator: Optional[str] = coordinator_option(),
+    num_processes: Optional[int] = num_processes_option(),
+    process_id: Optional[int] = process_id_option(),
 ) -> None:
     """Train a QMIX team and write policy.safetensors, config.json, learning_curve.csv/.png.
 
@@ -53,6 +64,10 @@ def pretrain(
 
     Example: qd pretrain --total-steps 2e5 --hidden-size 64 --out runs/try
     """
+    # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
+    # import does).
+    mesh = open_devices(devices, coordinator, num_processes, process_id)
+    from qmix_rl.devices import DeviceError, check_divides, is_writer
     from qmix_rl.checkpoint import CheckpointError
     from qmix_rl.config import NetworkConfig
     from qmix_rl.env import UnknownScenarioError
@@ -62,9 +77,10 @@ def pretrain(
 
     try:
         if resume is not None:
-            if given := flags_given(ctx, [n for n in ctx.params if n != "resume"]):
+            free = ("resume", *DEVICE_OPTIONS)
+            if given := flags_given(ctx, [n for n in ctx.params if n not in free]):
                 raise CliError(f"{given} cannot be given with --resume: the run's own "
-                               f"config.json fixes every setting")
+                               f"config.json fixes every setting but the devices")
             out = Path(resume)
             cfg = read_run_config(out)
             check_resumable(out)
@@ -73,24 +89,27 @@ def pretrain(
             cfg = PretrainConfig(
                 scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
                 test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
-                learning_rate=learning_rate, buffer_size=buffer_size,
+                learning_rate=learning_rate, buffer_size=buffer_size, batch_size=batch_size,
+                learning_starts=learning_starts,
                 target_update=target_update, network=NetworkConfig(hidden_size=hidden_size),
                 train_matmul_dtype=matmul_dtype,
             )
         cfg.validate()
         cfg = cfg.resolved()
-    except UnknownScenarioError as e:
+        check_divides(mesh, **{"--num-envs": cfg.num_envs, "--batch-size": cfg.batch_size})
+    except (UnknownScenarioError, DeviceError) as e:
         raise CliError(str(e)) from None
     except CheckpointError as e:
         raise CliError(str(e)) from None
     except ValueError as e:
         raise CliError(f"bad option: {e}") from None
-    if resume is None:
+    if resume is None and is_writer():  # the other processes of a run write nothing
         out = prepare_out_dir(out, overwrite)
     console.print(
         f"{'resuming' if resume else 'pretraining'} on [bold]{cfg.scenario}[/]: "
         f"{cfg.num_updates * cfg.steps_per_update:,} env steps, {cfg.num_envs} envs, hidden "
-        f"{cfg.network.hidden_size}, {cfg.train_matmul_dtype} gradient matmuls; writing to {out}"
+        f"{cfg.network.hidden_size}, {cfg.train_matmul_dtype} gradient matmuls, on "
+        f"{describe_mesh(mesh)}; writing to {out}"
     )
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
@@ -116,7 +135,8 @@ def pretrain(
                 )
 
         try:
-            summary = run_pretraining(cfg, out, on_progress, resume=resume is not None)
+            summary = run_pretraining(cfg, out, on_progress, resume=resume is not None,
+                                      mesh=mesh)
         except (TrainingDiverged, CheckpointError) as e:
             raise CliError(str(e)) from None
         except KeyboardInterrupt:

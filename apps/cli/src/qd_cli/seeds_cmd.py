@@ -25,6 +25,12 @@ def seeds(
     weight: float = typer.Option(
         _SEEDS.weight, help="Per-step shaping weight: reward - weight x |movement share - "
                             "target|."),
+    spread_target: List[float] = typer.Option(
+        [], help="A target ally spread in [0, 1] for the seed of the same position; give one "
+                 "per --target or none (no spread term)."),
+    spread_weight: float = typer.Option(
+        _SEEDS.spread_weight, help="Per-step spread shaping weight: reward - spread_weight x "
+                                   "|ally spread - spread target|."),
     total_steps: str = typer.Option(f"{_TRAIN.total_steps:g}".replace("e+0", "e"),
                                     help="Env steps per seed."),
     num_envs: int = typer.Option(_TRAIN.num_envs, help="Training envs per seed."),
@@ -57,7 +63,8 @@ def seeds(
                         gradient_steps=gradient_steps, learning_rate=learning_rate,
                         buffer_size=buffer_size, test_envs=test_envs, seed=seed)
         cfg = SeedsConfig(init_policy=init_policy, weight=weight, train=train,
-                          targets=tuple(target) or _SEEDS.targets)
+                          targets=tuple(target) or _SEEDS.targets,
+                          spread_targets=tuple(spread_target), spread_weight=spread_weight)
         cfg.validate()
         from qmix_rl.checkpoint import load_policy_checkpoint
 
@@ -69,8 +76,10 @@ def seeds(
     out = prepare_out_dir(out, overwrite)
     k = len(cfg.targets)
     per_seed = train.num_updates * train.steps_per_update
+    spread = f", spread weight {spread_weight:g}" if spread_target else ""
     console.print(f"training {k} seeds from {init_policy} for {per_seed:,} "
-                  f"env steps each (all at once), shaping weight {weight:g}; writing to {out}")
+                  f"env steps each (all at once), shaping weight {weight:g}{spread}; "
+                  f"writing to {out}")
     columns = (
         TextColumn("[progress.description]{task.description}"), BarColumn(),
         TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
@@ -101,8 +110,10 @@ def seeds(
 
     for r in rows:
         cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
+        spread_goal = ("" if r["target_ally_spread"] == "" else
+                       f"target spread {r['target_ally_spread']:g} -> ")
         console.print(f"seed {r['seed']}: target movement share {r['target_movement_share']:g} "
-                      f"-> {r['movement_share']:.2f}, "
+                      f"-> {r['movement_share']:.2f}, {spread_goal}"
                       f"spread {r['ally_spread']:.2f} (cell {cell}), test win rate "
                       f"{100 * r['test_win_rate']:.1f}%")
     console.print(f"done: {k} seeds in {out}; evolve from them with "

@@ -15,6 +15,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import Mesh, PartitionSpec
 from qdax.core.emitters.emitter import Emitter, EmitterState
 from qdax.core.emitters.multi_emitter import MultiEmitter
 from qdax.core.emitters.mutation_operators import isoline_variation
@@ -22,6 +23,7 @@ from qdax.core.emitters.standard_emitters import MixingEmitter
 
 from qd_core.config import EmitterConfig
 from qmix_rl.config import QmixLossConfig
+from qmix_rl.devices import AXIS
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
@@ -56,8 +58,9 @@ class QmixPGEmitter(Emitter):
     """QMIX policy-gradient offspring from repertoire parents (see module docstring)."""
 
     def __init__(self, cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
-                 example_segment: Segment):
+                 example_segment: Segment, mesh: Mesh):
         self._cfg = cfg
+        self._mesh = mesh
         self._nets = nets
         self._loss = loss
         self._example = example_segment
@@ -100,9 +103,16 @@ class QmixPGEmitter(Emitter):
         # the GRU backward pass becomes a batched one, which XLA's CPU backend runs ~25 %
         # slower (measured before packing: 24.6 s vs 18.9 s for 3 offspring x 10 steps at
         # hidden 256).
-        offspring = jax.lax.map(
-            lambda pk: self.improve(pk[0], emitter_state.buffer, pk[1]), (parents, keys)
-        )
+        def train_local(parents, keys, buffer):
+            return jax.lax.map(lambda pk: self.improve(pk[0], buffer, pk[1]), (parents, keys))
+
+        # Each device trains its share of the offspring against its own copy of the buffer,
+        # on the keys it would have had on one device: the same offspring on any mesh.
+        offspring = jax.shard_map(
+            train_local, mesh=self._mesh,
+            in_specs=(PartitionSpec(AXIS), PartitionSpec(AXIS), PartitionSpec()),
+            out_specs=PartitionSpec(AXIS), check_vma=False,
+        )(parents, keys, emitter_state.buffer)
         return offspring, {}
 
     def state_update(self, emitter_state, repertoire=None, genotypes=None, fitnesses=None,
@@ -117,7 +127,7 @@ def ga_variation(cfg: EmitterConfig):
 
 
 def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
-                 example_segment: Segment) -> Emitter:
+                 example_segment: Segment, mesh: Mesh) -> Emitter:
     """PG and Iso+LineDD offspring side by side through QDax's MultiEmitter."""
     ga = MixingEmitter(
         mutation_fn=lambda x, k: x,  # unused: every GA offspring is a variation (eq 3.6)
@@ -125,7 +135,7 @@ def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
         variation_percentage=1.0,
         batch_size=cfg.ga_offspring,
     )
-    emitters = [QmixPGEmitter(cfg, nets, loss, example_segment)] if cfg.pg_offspring else []
+    emitters = [QmixPGEmitter(cfg, nets, loss, example_segment, mesh)] if cfg.pg_offspring else []
     if cfg.ga_offspring:
         emitters.append(ga)
     return MultiEmitter(tuple(emitters))

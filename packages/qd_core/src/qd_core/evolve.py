@@ -12,6 +12,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh, PartitionSpec
 from qdax.core.map_elites import MAPElites
 from qdax.utils.metrics import default_qd_metrics
 
@@ -19,6 +20,7 @@ from qd_core.config import EvolveConfig
 from qd_core.emitters import episodes_to_segments, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team
+from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
@@ -31,6 +33,7 @@ METRIC_NAMES = ("coverage", "max_fitness", "qd_score")
 class Evolution(NamedTuple):
     team_env: TeamEnv
     nets: TeamNetworks
+    mesh: Mesh  # offspring and their scoring are split over it; the state is replicated
     # (population, key) -> (repertoire, emitter_state, metrics)
     init: Callable
     # (repertoire, emitter_state, key, n) -> (repertoire, emitter_state, key, metrics); n is
@@ -45,23 +48,47 @@ def stack_genotypes(genotypes: Sequence[TeamParams]) -> TeamParams:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *genotypes)
 
 
-def make_evolution(cfg: EvolveConfig) -> Evolution:
-    """The compiled pieces for `cfg`; configs that differ only in settings the compiled code
-    does not see (length, seed, checkpointing) share them, so a process compiles once."""
-    return _make_evolution(replace(cfg, total_steps=0, seed=0, checkpoint_every=1, random_init=0))
+def make_evolution(cfg: EvolveConfig, mesh: Mesh | None = None) -> Evolution:
+    """The compiled pieces for `cfg` on `mesh` (default: every local device, see
+    qmix_rl.devices.make_mesh); configs that differ only in settings the compiled code does
+    not see (length, seed, checkpointing) share them, so a process compiles once. Raises
+    qmix_rl's DeviceError when the offspring do not split evenly over the mesh."""
+    mesh = make_mesh() if mesh is None else mesh
+    e = cfg.emitter
+    check_divides(mesh, batch_size=e.batch_size, pg_offspring=e.pg_offspring)
+    return _make_evolution(replace(cfg, total_steps=0, seed=0, checkpoint_every=1, random_init=0),
+                           mesh)
+
+
+def pad_to_multiple(tree, n: int, multiple: int):
+    """Repeat the first entry of every leaf until the leading size `n` divides `multiple`."""
+    pad = -n % multiple
+    if not pad:
+        return tree
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]), tree)
 
 
 @lru_cache(maxsize=4)
-def _make_evolution(cfg: EvolveConfig) -> Evolution:
+def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
+
+    def score_local(genotypes: TeamParams, keys):
+        return jax.vmap(lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs))(
+            genotypes, keys)
+
+    # Each device scores whole genotypes: a genotype's episodes, fitness and descriptors
+    # are computed as on one device, whatever the device count.
+    score_split = jax.shard_map(score_local, mesh=mesh, in_specs=PartitionSpec(AXIS),
+                                out_specs=PartitionSpec(AXIS), check_vma=False)
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
         keys = jax.random.split(key, n)
-        scores, episodes = jax.vmap(
-            lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs)
-        )(genotypes, keys)
+        # An iteration's batch divides the device count (make_evolution checks); the initial
+        # population need not, and is padded with copies whose scores are dropped.
+        padded = pad_to_multiple((genotypes, keys), n, mesh.size)
+        scores, episodes = jax.tree.map(lambda x: x[:n], score_split(*padded))
         return scores.fitness, scores.descriptors, {"episodes": episodes}
 
     # One scored episode in the buffer's layout sizes the replay buffer.
@@ -77,16 +104,19 @@ def _make_evolution(cfg: EvolveConfig) -> Evolution:
     example = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), example)
     map_elites = MAPElites(
         scoring_function=scoring_function,
-        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example),
+        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh),
         metrics_function=partial(default_qd_metrics, qd_offset=QD_OFFSET),
     )
     centroids = grid_centroids(GRID_SHAPE)
+    # Everything a program returns is replicated: every process holds the whole state, so
+    # any of them can write it, and the next chunk takes it as it comes.
+    everywhere = replicated(mesh)
 
-    @jax.jit
+    @partial(jax.jit, out_shardings=everywhere)
     def init(population: TeamParams, key):
         return map_elites.init(population, centroids, key)
 
-    @partial(jax.jit, donate_argnums=(0, 1))
+    @partial(jax.jit, donate_argnums=(0, 1), out_shardings=everywhere)
     def run_iterations(repertoire, emitter_state, key, n):
         metrics = {m: jnp.full((cfg.chunk_iterations,), jnp.nan) for m in METRIC_NAMES}
 
@@ -100,7 +130,8 @@ def _make_evolution(cfg: EvolveConfig) -> Evolution:
 
         return jax.lax.fori_loop(0, n, body, (repertoire, emitter_state, key, metrics))
 
-    return Evolution(team_env, nets, init, run_iterations, jax.jit(scoring_function))
+    return Evolution(team_env, nets, mesh, init, run_iterations,
+                     jax.jit(scoring_function, out_shardings=everywhere))
 
 
 _COMPILED_CHUNKS: dict = {}
@@ -117,8 +148,12 @@ def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
     if signature not in _COMPILED_CHUNKS:
         if len(_COMPILED_CHUNKS) >= 4:
             _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
-        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(
-            repertoire, emitter_state, key, 1).compile()
+        # Laid out as run_iterations returns them (replicated), so that chunk after chunk
+        # takes its own outputs without a copy.
+        placed = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+            x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
+            sharding=replicated(ev.mesh)), (repertoire, emitter_state, key))
+        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(*placed, 1).compile()
         release_free_memory()
     return _COMPILED_CHUNKS[signature]
 

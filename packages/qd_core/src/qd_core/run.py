@@ -9,7 +9,9 @@ Files in the run directory (all written atomically):
   heatmap.png, curves.png  fitness over the grid; coverage, max fitness, QD score vs env steps
 
 Resuming from `run_state.safetensors` replays the same PRNG stream from the saved key, so a
-killed and resumed run ends with the same repertoire as an uninterrupted one.
+killed and resumed run ends with the same repertoire as an uninterrupted one, on any number
+of devices. In a multi-process run every process computes, only process 0 writes, and every
+process reads the run directory, which must be on a file system they share.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import Callable, Optional, Sequence
 
 import jax
 import numpy as np
+from jax.sharding import Mesh
 
 from qd_core.config import EvolveConfig
 from qd_core.evolve import METRIC_NAMES, compile_chunks, initial_population, make_evolution
@@ -31,6 +34,7 @@ from qd_core.repertoire import (
     read_run_state_info, save_repertoire, save_run_state,
 )
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, policy_files
+from qmix_rl.devices import is_writer, to_mesh
 from qmix_rl.fileio import atomic_write_csv, atomic_write_text
 from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory
@@ -50,7 +54,7 @@ class EvolveProgress:
     coverage: float
     max_fitness: float
     qd_score: float
-    checkpointed: bool
+    checkpointed: bool  # this process saved the run state (only process 0 writes)
 
 
 def load_seed_policies(refs: Sequence[str], scenario: str,
@@ -81,7 +85,8 @@ def read_run_config(run_dir: Path) -> tuple[EvolveConfig, dict]:
 
 
 def write_metrics(out: Path, rows: list[dict]) -> None:
-    atomic_write_csv(out / "metrics.csv", METRICS_COLUMNS, rows)
+    if is_writer():
+        atomic_write_csv(out / "metrics.csv", METRICS_COLUMNS, rows)
 
 
 def _fallback(out: Path) -> str:
@@ -101,13 +106,15 @@ def run_evolution(
     seed_refs: Sequence[str] = (),
     on_progress: Callable[[EvolveProgress], None] = lambda p: None,
     resume: bool = False,
+    mesh: Optional[Mesh] = None,
 ) -> dict:
-    """Run (or with `resume`, continue) MAP-Elites into `out`, which must exist. Returns a
-    summary dict. Raises KeyboardInterrupt through, with the last checkpoint intact."""
+    """Run (or with `resume`, continue) MAP-Elites into `out`, which must exist, on `mesh`
+    (default: every local device). Returns a summary dict. Raises KeyboardInterrupt
+    through, with the last checkpoint intact."""
     out = Path(out)
     start = time.perf_counter()
     cfg = cfg.resolved()  # config.json records what "auto" meant here
-    ev = make_evolution(cfg)
+    ev = make_evolution(cfg, mesh)
     spec = ev.team_env.spec
     cfg.validate(spec.max_steps)
     per_iteration = cfg.env_steps_per_iteration(spec.max_steps)
@@ -127,12 +134,14 @@ def run_evolution(
             state, info = load_run_state(out / RUN_STATE_FILE, template)
         except RepertoireError as e:
             raise RepertoireError(f"cannot resume: {e}. {_fallback(out)}") from None
+        state = to_mesh(state, ev.mesh)
         repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))
         iteration, rows, wall_offset = info["iteration"], info["metrics"], info["wall_time"]
         seed_refs = info.get("seed_policies", [])
     else:
         k_population, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
         population = initial_population(ev.nets, cfg.random_init, seeds, k_population)
+        population, k_init, key = to_mesh((population, k_init, key), ev.mesh)
         repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, population, k_init)
         run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key)
         repertoire, emitter_state, m = ev.init(population, k_init)
@@ -141,12 +150,16 @@ def run_evolution(
         rows = [dict(iteration=0, env_steps=0, **{k: float(m[k]) for k in METRIC_NAMES},
                      wall_time=round(time.perf_counter() - start, 3))]
     run_config = {"evolve": cfg.to_dict(), "seed_policies": list(seed_refs)}
-    atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
+    writer = is_writer()
+    if writer:
+        atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
 
     def wall() -> float:
         return round(wall_offset + time.perf_counter() - start, 3)
 
     def checkpoint() -> None:
+        if not writer:
+            return
         save_run_state(out / RUN_STATE_FILE,
                        {"repertoire": repertoire, "emitter_state": emitter_state, "key": key},
                        {"iteration": iteration, "metrics": rows, "wall_time": wall(),
@@ -157,6 +170,8 @@ def run_evolution(
     title = f"MAP-Elites on {cfg.scenario}"
 
     def figures() -> None:
+        if not writer:
+            return
         plot_heatmap(out / "heatmap.png", np.asarray(repertoire.fitnesses),
                      f"{title}: fitness of the elites, iteration {iteration}")
         plot_curves(out / "curves.png", rows, title)
@@ -176,8 +191,8 @@ def run_evolution(
             rows.append(dict(iteration=it, env_steps=it * per_iteration,
                              **{k: float(metrics[k][i]) for k in METRIC_NAMES}, wall_time=now))
         iteration += n
-        checkpointed = iteration % cfg.checkpoint_every == 0 or iteration == total
-        if checkpointed:
+        due = iteration % cfg.checkpoint_every == 0 or iteration == total
+        if due:
             checkpoint()
             figures()
         else:
@@ -187,8 +202,8 @@ def run_evolution(
         last = rows[-1]
         on_progress(EvolveProgress(iteration, total, iteration * per_iteration,
                                    total * per_iteration, rate, last["coverage"],
-                                   last["max_fitness"], last["qd_score"], checkpointed))
-    if not (out / "heatmap.png").exists():
+                                   last["max_fitness"], last["qd_score"], due and writer))
+    if writer and not (out / "heatmap.png").exists():
         figures()  # a run that needed no chunk (resumed when already complete)
     return dict(iteration=iteration, env_steps=iteration * per_iteration, wall_time=wall(),
                 final=rows[-1], repertoire=str(out / REPERTOIRE_FILE))

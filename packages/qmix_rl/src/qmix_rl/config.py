@@ -162,10 +162,14 @@ class SeedsConfig:
     init_policy: str = "builtin:2s3z"
     targets: tuple[float, ...] = DEFAULT_TARGETS  # movement shares, one seed each
     weight: float = 0.05
+    # Ally spreads, one per seed, or () for no spread term.
+    spread_targets: tuple[float, ...] = ()
+    spread_weight: float = 0.1
     train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
 
     def __post_init__(self):  # JSON gives lists
         object.__setattr__(self, "targets", tuple(map(float, self.targets)))
+        object.__setattr__(self, "spread_targets", tuple(map(float, self.spread_targets)))
 
     def validate(self) -> None:
         if not self.targets:
@@ -175,6 +179,17 @@ class SeedsConfig:
                 raise ValueError(f"a target is a movement share in [0, 1], got {t}")
         if not self.weight > 0:
             raise ValueError(f"the shaping weight must be positive, got {self.weight}")
+        if self.spread_targets:
+            if len(self.spread_targets) != len(self.targets):
+                raise ValueError(
+                    f"give one spread target per movement target or none: "
+                    f"{len(self.spread_targets)} spread targets for {len(self.targets)} seeds")
+            for t in self.spread_targets:
+                if not 0.0 <= t <= 1.0:
+                    raise ValueError(f"a spread target is an ally spread in [0, 1], got {t}")
+            if not self.spread_weight > 0:
+                raise ValueError(
+                    f"the spread shaping weight must be positive, got {self.spread_weight}")
         self.train.validate()
 
     def to_dict(self) -> dict[str, Any]:

@@ -25,11 +25,13 @@ from typing import Callable, Optional
 
 import jax
 import numpy as np
+from jax.sharding import Mesh
 
 from qmix_rl.checkpoint import (
     CheckpointError, load_policy_checkpoint, load_state, read_state_info, save_policy,
     save_state,
 )
+from qmix_rl.devices import is_writer, to_mesh
 from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from qmix_rl.config import PretrainConfig
 from qmix_rl.env import TeamEnv
@@ -64,7 +66,8 @@ class Progress:
 
 
 def write_learning_curve(out: Path, rows: list[dict]) -> None:
-    atomic_write_csv(out / "learning_curve.csv", CURVE_COLUMNS, rows)
+    if is_writer():
+        atomic_write_csv(out / "learning_curve.csv", CURVE_COLUMNS, rows)
 
 
 def plot_learning_curve(out: Path, rows: list[dict], title: str) -> None:
@@ -127,6 +130,7 @@ def run_pretraining(
     on_progress: Callable[[Progress], None] = lambda p: None,
     progress_chunks_per_test: int = 5,
     resume: bool = False,
+    mesh: Optional[Mesh] = None,
 ) -> dict:
     """Train, test every `cfg.test_every` of training on `cfg.test_envs` envs, write the
     files above into `out` (which must exist). With `resume`, continue the unfinished run
@@ -138,7 +142,8 @@ def run_pretraining(
     out = Path(out)
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
-    trainer = make_pretrainer(cfg, team_env, nets)
+    trainer = make_pretrainer(cfg, team_env, nets, mesh)
+    writer = is_writer()
 
     key = jax.random.PRNGKey(cfg.seed)
     k_init, k_test = jax.random.split(key)
@@ -161,10 +166,12 @@ def run_pretraining(
                                      TRAIN_STATE_VERSION)
         except CheckpointError as e:
             raise CheckpointError(f"cannot resume: {e}. {_fallback(out)}") from None
+        state = to_mesh(state, trainer.mesh)
         rows, done_updates, wall_offset = info["rows"], info["done_updates"], info["wall_time"]
     else:
-        atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
-        state = trainer.init(k_init)
+        if writer:
+            atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
+        state = trainer.init(to_mesh(k_init, trainer.mesh))
         release_free_memory()  # what compiling `init` freed
         rows, done_updates, wall_offset = [], 0, 0.0
 
@@ -174,7 +181,8 @@ def run_pretraining(
     def test(env_steps: int, loss: float) -> dict:
         # Every test uses its own fixed key, independent of training, so that two policies
         # tested at the same point face the same episodes.
-        stats = trainer.test(state.params, jax.random.fold_in(k_test, len(rows))).stats
+        test_key = to_mesh(jax.random.fold_in(k_test, len(rows)), trainer.mesh)
+        stats = trainer.test(state.params, test_key).stats
         row = dict(
             env_steps=env_steps,
             test_return=float(np.mean(stats.episode_return)),
@@ -187,6 +195,8 @@ def run_pretraining(
         return row
 
     def checkpoint() -> None:
+        if not writer:
+            return
         save_policy(
             out / POLICY_FILE, state.params, team_env.spec, cfg.network, cfg.to_dict(),
             extra={"env_steps": int(state.env_steps), "learning_curve": rows[-1:]},
@@ -201,7 +211,8 @@ def run_pretraining(
         # this process, save only once the training since the last one is STATE_SAVE_GAP
         # times what that save took (at most ~5 % of the time goes to saving).
         now = time.perf_counter()
-        if last_save["at"] is not None and now - last_save["at"] < STATE_SAVE_GAP * last_save["took"]:
+        if not writer or (last_save["at"] is not None
+                          and now - last_save["at"] < STATE_SAVE_GAP * last_save["took"]):
             return
         save_state(out / TRAIN_STATE_FILE, state, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION,
                    {"config": cfg.to_dict(), "rows": rows, "done_updates": done_updates,
@@ -247,9 +258,10 @@ def run_pretraining(
         rate = (env_steps - start_steps) / max(now - started_at, 1e-9)
         on_progress(Progress(env_steps, total_steps, rate, last_test["test_win_rate"],
                              last_test["test_return"], chunk_loss))
-    plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
-    # The policy and curve are final; the state (GBs at the thesis size) has no further use.
-    (out / TRAIN_STATE_FILE).unlink(missing_ok=True)
+    if writer:
+        plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
+        # The policy and curve are final; the state (GBs at the thesis size) has no use left.
+        (out / TRAIN_STATE_FILE).unlink(missing_ok=True)
     return dict(
         env_steps=int(state.env_steps), wall_time=wall(), final=rows[-1],
         mean_last3_win_rate=float(np.mean([r["test_win_rate"] for r in rows[-3:]])),

@@ -3,13 +3,14 @@ own target movement share, so that MAP-Elites starts from strong teams spread ov
 instead of from one.
 
 A seed's training reward is the env reward plus a small per-step bonus for acting like its
-target, measured per step as the movement-share descriptor measures a whole episode:
+target, measured per step as the descriptors measure a whole episode:
 
     bonus = -weight * |movement / (movement + attack) actions of the alive allies - target|
+            - spread_weight * |mean pairwise distance of the alive allies / 8 - spread_target|
 
-There is no term toward a target ally spread: from the bundled 2s3z policy, such a term
-(weights 0.05 to 0.25, 2e5 steps) lowered the win rate without moving the spread
-(docs/repertoire.md).
+The spread term is off unless a seed has a spread target. It is measured after the step, so
+that the step's moves are what it rewards. Short runs of it (2e5 steps, weights 0.05 to 0.25)
+lowered the win rate without moving the spread; what longer runs do is in docs/repertoire.md.
 
 Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
 judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
@@ -31,13 +32,15 @@ import numpy as np
 
 from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
 from qmix_rl.config import SeedsConfig
+from qmix_rl.devices import make_mesh
 from qmix_rl.env import TeamEnv
 from qmix_rl.fileio import atomic_write_csv, atomic_write_text
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, behaviour_descriptors, greedy_rollout,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, behaviour_descriptors, greedy_rollout,
+    mean_pairwise_distance,
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
@@ -45,6 +48,8 @@ class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state
     target: jax.Array  # () this env's team's target movement share
     weight: jax.Array  # () its shaping weight
+    spread_target: jax.Array  # () its target ally spread
+    spread_weight: jax.Array  # () 0 when the seed has no spread target
 
 
 def step_movement_share(smax_state, actions: jax.Array, num_allies: int):
@@ -56,9 +61,26 @@ def step_movement_share(smax_state, actions: jax.Array, num_allies: int):
     return moves / jnp.maximum(acted, 1), acted > 0
 
 
-def behaviour_bonus(smax_state, actions, target, weight, num_allies: int) -> jax.Array:
+def step_ally_spread(smax_state, num_allies: int):
+    """The alive allies' mean pairwise distance over SPREAD_SCALE, and whether two allies are
+    alive to measure it. Not clipped: the descriptor clips only its episode mean, and a
+    clipped step term would give no signal to a team spread wider than SPREAD_SCALE."""
+    units = smax_state.state
+    spread, has_pair = mean_pairwise_distance(units.unit_positions[:num_allies],
+                                              units.unit_alive[:num_allies])
+    return spread / SPREAD_SCALE, has_pair
+
+
+def behaviour_bonus(smax_state, actions, target, weight, num_allies: int,
+                    spread_target=0.0, spread_weight=0.0, next_smax_state=None) -> jax.Array:
+    """The shaping bonus of one step: `smax_state` before it, `next_smax_state` after it
+    (needed only with a spread weight)."""
     share, defined = step_movement_share(smax_state, actions, num_allies)
-    return -weight * jnp.where(defined, jnp.abs(share - target), 0.0)
+    bonus = -weight * jnp.where(defined, jnp.abs(share - target), 0.0)
+    if next_smax_state is None:
+        return bonus
+    spread, has_pair = step_ally_spread(next_smax_state, num_allies)
+    return bonus - spread_weight * jnp.where(has_pair, jnp.abs(spread - spread_target), 0.0)
 
 
 class ShapedTeamEnv(TeamEnv):
@@ -68,20 +90,23 @@ class ShapedTeamEnv(TeamEnv):
 
     def reset(self, key: jax.Array):
         obs, world, avail, smax = super().reset(key)
-        return obs, world, avail, ShapedState(smax, jnp.zeros(()), jnp.zeros(()))
+        zero = jnp.zeros(())
+        return obs, world, avail, ShapedState(smax, zero, zero, zero, zero)
 
     def step(self, key: jax.Array, state: ShapedState, actions: jax.Array, auto_reset: bool):
         if auto_reset:
             raise ValueError("ShapedTeamEnv steps through step_batch_auto_reset")
-        bonus = behaviour_bonus(state.smax, actions, state.target, state.weight,
-                                self.num_agents)
         obs, world, avail, smax, reward, done = super().step(key, state.smax, actions, False)
+        bonus = behaviour_bonus(state.smax, actions, state.target, state.weight,
+                                self.num_agents, state.spread_target, state.spread_weight, smax)
         return obs, world, avail, state._replace(smax=smax), reward + bonus, done
 
     def step_batch_auto_reset(self, keys: jax.Array, states: ShapedState, actions: jax.Array):
         obs, world, avail, new, reward, done = super().step_batch_auto_reset(keys, states, actions)
-        # A fresh episode keeps its env's target and weight (reset would zero them).
-        new = new._replace(target=states.target, weight=states.weight)
+        # A fresh episode keeps its env's targets and weights (reset would zero them).
+        new = new._replace(target=states.target, weight=states.weight,
+                           spread_target=states.spread_target,
+                           spread_weight=states.spread_weight)
         return obs, world, avail, new, reward, done
 
 
@@ -101,24 +126,29 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     train = cfg.train
     plain_env = TeamEnv(train.scenario)
     shaped_env = ShapedTeamEnv(train.scenario)
-    trainer = make_pretrainer(train, shaped_env, nets)
+    # One device: the seeds are already a batch (vmapped), each with few envs.
+    trainer = make_pretrainer(train, shaped_env, nets, make_mesh(1))
     tx = make_optimizer(train)
     targets = jnp.asarray(cfg.targets, jnp.float32)
     k = targets.shape[0]
+    spread_targets = jnp.asarray(cfg.spread_targets or (0.0,) * k, jnp.float32)
+    spread_weight = jnp.float32(cfg.spread_weight if cfg.spread_targets else 0.0)
 
     @jax.jit
     def init(key, params: TeamParams) -> TrainState:
-        def one(key, target):
+        def one(key, target, spread_target):
             ts = trainer.init(key)
             n = train.num_envs
             env_state = ts.envs.env_state._replace(
-                target=jnp.full((n,), target), weight=jnp.full((n,), cfg.weight, jnp.float32))
+                target=jnp.full((n,), target), weight=jnp.full((n,), cfg.weight, jnp.float32),
+                spread_target=jnp.full((n,), spread_target),
+                spread_weight=jnp.full((n,), spread_weight))
             # Copies, not the same buffers: params and target are updated (donated) apart.
             return ts._replace(params=jax.tree.map(jnp.copy, params),
                                target_params=jax.tree.map(jnp.copy, params),
                                opt_state=tx.init(params),
                                envs=ts.envs._replace(env_state=env_state))
-        return jax.vmap(one)(jax.random.split(key, k), targets)
+        return jax.vmap(one)(jax.random.split(key, k), targets, spread_targets)
 
     @jax.jit
     def run_updates(states: TrainState, n):
@@ -148,8 +178,8 @@ def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable
 
 SEEDS_FILE = "seeds.csv"
 SEEDS_CONFIG_FILE = "config.json"
-SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "test_win_rate", "movement_share",
-                 "ally_spread")
+SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", "test_win_rate",
+                 "movement_share", "ally_spread")
 
 
 def seed_file(i: int) -> str:
@@ -205,11 +235,15 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     rows = []
     for i, target in enumerate(cfg.targets):
         seed_params = jax.tree.map(lambda x, i=i: x[i], states.params)
+        spread_target = cfg.spread_targets[i] if cfg.spread_targets else None
+        extra = {"behaviour_target": target, "behaviour_weight": cfg.weight,
+                 "init_policy": cfg.init_policy, "test_win_rate": float(won[i])}
+        if spread_target is not None:
+            extra.update(spread_target=spread_target, spread_weight=cfg.spread_weight)
         save_policy(out / seed_file(i), seed_params, team_env.spec, cfg.train.network,
-                    cfg.train.to_dict(), extra={
-                        "behaviour_target": target, "behaviour_weight": cfg.weight,
-                        "init_policy": cfg.init_policy, "test_win_rate": float(won[i])})
+                    cfg.train.to_dict(), extra=extra)
         rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target,
+                         target_ally_spread="" if spread_target is None else spread_target,
                          test_win_rate=round(float(won[i]), 4),
                          movement_share=round(float(desc[i, 0]), 4),
                          ally_spread=round(float(desc[i, 1]), 4)))

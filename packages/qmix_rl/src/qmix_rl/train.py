@@ -5,6 +5,11 @@ of updates, so it compiles once and the caller can show progress and test betwee
 One update = one epsilon-greedy rollout of `rollout_steps` in every env (auto-resetting, the
 envs carry on across updates), its segments into the replay buffer, then `gradient_steps`
 gradient steps on uniform minibatches, then the target network update.
+
+On a mesh of several devices (qmix_rl.devices) the envs and each minibatch are split over
+the devices, data-parallel: XLA sums the loss, and so the gradients, across them. The replay
+buffer and the parameters are replicated, so every device samples the same minibatches it
+would alone and the result is the one-device result up to the order of float additions.
 """
 
 from __future__ import annotations
@@ -15,8 +20,10 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import Mesh
 
 from qmix_rl.config import PretrainConfig
+from qmix_rl.devices import check_divides, make_mesh, replicated, split_along
 from qmix_rl.env import TeamEnv
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.memory import release_free_memory
@@ -63,6 +70,7 @@ class Pretrainer(NamedTuple):
     collect: Callable
     run_updates: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkMetrics]]
     test: Callable[[TeamParams, jax.Array], RolloutResult]
+    mesh: Mesh
 
 
 def make_optimizer(cfg: PretrainConfig) -> optax.GradientTransformation:
@@ -172,8 +180,14 @@ def episode_gradient_updates(
     return params, opt_state, losses, index
 
 
-def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) -> Pretrainer:
+def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
+                    mesh: Mesh | None = None) -> Pretrainer:
+    """The compiled pieces of a pretraining run on `mesh` (default: every local device).
+    Raises qmix_rl's DeviceError when the envs or minibatches do not split over it."""
     cfg.validate()
+    mesh = make_mesh() if mesh is None else mesh
+    check_divides(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size)
+    everywhere = replicated(mesh)
     tx = make_optimizer(cfg)
     n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
     step_envs = team_env.step_batch_auto_reset
@@ -183,8 +197,8 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
         # SMAX's reset yields some weakly typed leaves that a step makes strong; without
         # this the second chunk of training would recompile.
         env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
-        return EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
-                        jnp.ones((n_envs,), bool))
+        return split_along(EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
+                                    jnp.ones((n_envs,), bool)), mesh)
 
     def collect(params: TeamParams, envs: EnvCarry, key, eps) -> tuple[EnvCarry, Segment]:
         start_hidden = jnp.where(envs.first[:, None, None], 0.0, envs.hidden)
@@ -203,9 +217,9 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
             )
             return EnvCarry(obs, world, avail, env_state, hidden, done), fields
 
-        envs, fields = jax.lax.scan(step, envs, jax.random.split(key, n_steps))
+        envs, fields = jax.lax.scan(step, split_along(envs, mesh), jax.random.split(key, n_steps))
         batch_major = {k: jnp.swapaxes(v, 0, 1) for k, v in fields.items()}
-        return envs, Segment(**batch_major, hidden=start_hidden)
+        return split_along(envs, mesh), Segment(**batch_major, hidden=start_hidden)
 
     def init(key) -> TrainState:
         k_params, k_env, k_seg, key = jax.random.split(key, 4)
@@ -228,6 +242,7 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
         # Sampled outside the cond: a buffer passed into a cond branch gets copied whole by
         # XLA on every update, which cost more than the gradient steps themselves.
         minibatches = sample(buffer, k_sample, (cfg.gradient_steps, cfg.batch_size))
+        minibatches = split_along(minibatches, mesh, axis=1)  # (G, B, ...): B over devices
 
         def learn(minibatches):
             params, opt_state, losses = gradient_updates(
@@ -253,19 +268,21 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks) 
 
     # The state is donated: the replay buffer (GBs at the thesis size) is updated in place
     # instead of copied on every call. Callers must use the returned state only.
-    @partial(jax.jit, donate_argnums=0)
+    # Returned replicated, as every program here returns its state: any process can write it.
+    @partial(jax.jit, donate_argnums=0, out_shardings=everywhere)
     def run_updates(ts: TrainState, num_updates) -> tuple[TrainState, ChunkMetrics]:
         metrics = ChunkMetrics(jnp.float32(0.0), jnp.int32(0))
         return jax.lax.fori_loop(
             0, num_updates, lambda _, c: one_update(*c), (ts, metrics)
         )
 
-    @jax.jit
+    @partial(jax.jit, out_shardings=everywhere)
     def test(params: TeamParams, key) -> RolloutResult:
         return greedy_rollout(team_env, nets, params, key, cfg.test_envs)
 
     return Pretrainer(
-        init=jax.jit(init), collect=jax.jit(collect), run_updates=run_updates, test=test
+        init=jax.jit(init, out_shardings=everywhere), collect=jax.jit(collect),
+        run_updates=run_updates, test=test, mesh=mesh,
     )
 
 
@@ -274,6 +291,9 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
     or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
     exists: the compiler's transient heap is then handed back to the OS before the replay
     buffer is allocated, instead of staying resident on top of it."""
-    compiled = trainer.run_updates.lower(template, 1).compile()
+    placed = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+        x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
+        sharding=replicated(trainer.mesh)), template)
+    compiled = trainer.run_updates.lower(placed, 1).compile()
     release_free_memory()
     return compiled
