@@ -270,3 +270,14 @@ def test_run_refuses_a_bad_preset_before_starting(tmp_path):
     assert invoke("run", "--preset", "nope").exit_code == 2
     shown = invoke("run", "--show-preset", "demo")
     assert shown.exit_code == 0 and "[evolve]" in shown.output
+
+
+@pytest.mark.parametrize("name", ["demo", "gpu", "thesis"])
+def test_every_bundled_preset_parses(name, tmp_path):
+    """Every stage's options are parsed before the run directory is touched: a preset that
+    parses gets as far as refusing the existing --out."""
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "file").write_text("")
+    result = invoke("run", "--preset", name, "--out", taken)
+    assert result.exit_code == 2 and "already exists" in result.output, result.output

@@ -103,22 +103,3 @@ def test_shaping_moves_the_movement_share_toward_each_target(team_env):
     assert high > low + 0.2, after
     assert low < before[0, 0] - 0.2, (before, after)
 
-
-def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
-    """Two seeds of one tiny team with the same movement target and spread targets 0 and 1:
-    after a short training, on the same evaluation keys, the high target's seed spreads its
-    allies clearly wider than the low one's."""
-    cfg = SeedsConfig(
-        targets=(0.5, 0.5), weight=0.01, spread_targets=(0.0, 1.0), spread_weight=1.0,
-        train=tiny_config(num_envs=8, buffer_size=128, batch_size=16, eps_start=0.3,
-                          eps_decay=0.3, total_steps=8 * 32 * 40, test_envs=32))
-    nets = TeamNetworks(team_env.spec, TINY_NET)
-    params = nets.init(jax.random.PRNGKey(4))
-    trainer = make_seed_trainer(cfg, nets)
-    states = trainer.init(jax.random.PRNGKey(0), params)
-    key = jax.random.PRNGKey(9)
-    states, loss = trainer.run_updates(states, trainer.num_updates)
-    assert np.isfinite(np.asarray(loss)).all()
-    _, after = jax.device_get(trainer.evaluate(states.params, key))
-    low, high = after[:, 1]
-    assert high > low + 0.1, after

@@ -131,7 +131,7 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
 
 def run(
     ctx: typer.Context,
-    preset: str = typer.Option("demo", help="Bundled preset (demo, thesis) or a TOML file."),
+    preset: str = typer.Option("demo", help="Bundled preset (demo, gpu, thesis) or a TOML file."),
     out: Optional[Path] = typer.Option(
         None, help="Directory for every stage's files; default runs/<preset name>."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
