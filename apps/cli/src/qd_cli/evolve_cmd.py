@@ -11,10 +11,9 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import (
-    DEVICE_OPTIONS, coordinator_option, describe_mesh, devices_option, num_processes_option,
-    open_devices, process_id_option,
-    CliError, console, discard_unstarted_run, flags_given, format_count, on_command_line,
-    parse_count, prepare_out_dir,
+    DEVICE_OPTIONS, CliError, console, coordinator_option, describe_mesh, devices_option,
+    discard_unstarted_run, flags_given, format_count, num_processes_option, on_command_line,
+    open_devices, parse_count, prepare_out_dir, process_id_option,
 )
 from qd_core.config import EmitterConfig, EvolveConfig
 from qmix_rl.config import NetworkConfig

@@ -4,7 +4,8 @@ The PG emitter keeps the shared replay buffer of scored episodes in its state. F
 offspring it picks a parent from the repertoire, takes `gradient_steps` QMIX gradient steps
 on fresh minibatches with the parent itself as the (fixed) target network, and returns
 tau * trained + (1 - tau) * parent. Its keys come from MAP-Elites' key of the iteration,
-so every iteration draws new minibatches (the thesis' emitter reused one key forever).
+so every iteration draws new minibatches (the thesis' emitter reused one key forever). The
+offspring are split over the devices of the mesh, each device with a copy of the buffer.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """MAP-Elites over QMIX teams on QDax: the scoring function and the compiled pieces of the
 loop (initial repertoire, chunks of iterations); the config is `qd_core.config.EvolveConfig`.
 
+The pieces run on a mesh of devices (qmix_rl.devices): each device scores and trains its
+share of an iteration's offspring, and the repertoire and emitter state are replicated.
 `run.py` drives these pieces and writes the run directory; this module holds no I/O.
 """
 
@@ -61,7 +63,8 @@ def make_evolution(cfg: EvolveConfig, mesh: Mesh | None = None) -> Evolution:
 
 
 def pad_to_multiple(tree, n: int, multiple: int):
-    """Repeat the first entry of every leaf until the leading size `n` divides `multiple`."""
+    """Append copies of every leaf's first entry until its leading size `n` is a multiple of
+    `multiple`."""
     pad = -n % multiple
     if not pad:
         return tree
