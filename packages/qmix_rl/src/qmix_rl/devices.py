@@ -89,7 +89,11 @@ def replicated(mesh: Mesh) -> NamedSharding:
 
 
 def split_along(tree, mesh: Mesh, axis: int = 0):
-    """Inside a compiled program: lay every leaf of `tree` out along dimension `axis`."""
+    """Inside a compiled program: lay every leaf of `tree` out along dimension `axis`. On one
+    device there is nothing to split, and the constraint is left out: under vmap (the seed
+    trainer) XLA aborted compiling it late in a long process."""
+    if mesh.size == 1:
+        return tree
     return jax.lax.with_sharding_constraint(tree, along(mesh, axis))
 
 

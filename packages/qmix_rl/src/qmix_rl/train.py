@@ -187,7 +187,8 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
     cfg.validate()
     mesh = make_mesh() if mesh is None else mesh
     check_divides(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size)
-    everywhere = replicated(mesh)
+    # One device needs no placement (and the seed trainer vmaps these programs).
+    everywhere = replicated(mesh) if mesh.size > 1 else None
     tx = make_optimizer(cfg)
     n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
     step_envs = team_env.step_batch_auto_reset
@@ -291,9 +292,9 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
     or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
     exists: the compiler's transient heap is then handed back to the OS before the replay
     buffer is allocated, instead of staying resident on top of it."""
-    placed = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
-        x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
-        sharding=replicated(trainer.mesh)), template)
+    placed = template if trainer.mesh.size == 1 else jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
+                                       sharding=replicated(trainer.mesh)), template)
     compiled = trainer.run_updates.lower(placed, 1).compile()
     release_free_memory()
     return compiled
