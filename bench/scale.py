@@ -105,7 +105,7 @@ def main() -> None:
         print(json.dumps(measure(a.worker, a.size, a.iterations, a.updates)))
         return
 
-    import jax  # only to learn what this machine has; the workers start their own
+    import jax  # only to list the devices present; each worker starts its own JAX
 
     gpus = [d for d in jax.devices() if d.platform != "cpu"]
     print(f"machine: {len(gpus)} GPU(s) {gpus[0].device_kind if gpus else ''}, size {a.size}; "
@@ -117,7 +117,7 @@ def main() -> None:
             env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
                                 f" --xla_force_host_platform_device_count={n}").strip()
         elif n > len(gpus):
-            print(f"{n} devices: this machine has {len(gpus)} GPU(s); skipped")
+            print(f"{n} devices: only {len(gpus)} GPU(s) present; skipped")
             continue
         done = subprocess.run([sys.executable, __file__, "--worker", str(n), "--size", a.size,
                                "--iterations", str(a.iterations), "--updates", str(a.updates)],
