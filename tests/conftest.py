@@ -3,17 +3,43 @@ function is built once per session and shared."""
 
 from __future__ import annotations
 
-# No persistent compilation cache: jaxlib 0.10.2 crashed (a segmentation fault in
-# compilation_cache.put_executable_and_time) while writing a seed trainer's executable late
-# in a full run of the suite, which passed when that test ran alone. Compiling afresh is
-# slower but cannot crash that way.
-import jax
-import pytest
+import atexit
+import gc
+import os
+import shutil
+import tempfile
 
-from qmix_rl.config import NetworkConfig, PretrainConfig
-from qmix_rl.env import TeamEnv
-from qmix_rl.networks import TeamNetworks
-from qmix_rl.train import make_pretrainer
+# Runs, resumes and CLI subprocesses each build their own closures, which JAX would compile
+# afresh although the programs are the same. A persistent compilation cache, fresh for each
+# session and inherited by subprocesses, compiles each program once (it halves the pretraining
+# tests' time). Set before jax is imported, which reads these at import.
+_JAX_CACHE = tempfile.mkdtemp(prefix="qd-tests-jax-cache-")
+atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from qmix_rl.config import NetworkConfig, PretrainConfig  # noqa: E402
+from qmix_rl.env import TeamEnv  # noqa: E402
+from qmix_rl.networks import TeamNetworks  # noqa: E402
+from qmix_rl.train import make_pretrainer  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop every compiled program after each test module. Each XLA:CPU executable holds
+    memory mappings of its own, and jit keeps the executables of every function still alive;
+    a whole run of the suite kept tens of thousands of mappings and reached the kernel's
+    per-process limit (vm.max_map_count, 65,530 by default), at which point XLA crashed
+    (segmentation fault, or abort) inside its next compilation. Session fixtures that are
+    used again compile again, once per module (from the persistent cache)."""
+    yield
+    jax.clear_caches()
+    gc.collect()
+
 
 TINY_NET = NetworkConfig(hidden_size=32, mixer_embed_dim=8, mixer_hypernet_hidden=16)
 
