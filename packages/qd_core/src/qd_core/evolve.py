@@ -22,7 +22,7 @@ from qd_core.config import EvolveConfig
 from qd_core.emitters import episodes_to_segments, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team
-from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated
+from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
@@ -153,9 +153,7 @@ def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
             _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
         # Laid out as run_iterations returns them (replicated), so that chunk after chunk
         # takes its own outputs without a copy.
-        placed = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
-            x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
-            sharding=replicated(ev.mesh)), (repertoire, emitter_state, key))
+        placed = replicated_shapes((repertoire, emitter_state, key), ev.mesh)
         _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(*placed, 1).compile()
         release_free_memory()
     return _COMPILED_CHUNKS[signature]

@@ -88,10 +88,19 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 
 
+def replicated_shapes(tree, mesh: Mesh):
+    """ShapeDtypeStructs of `tree`'s leaves (arrays or ShapeDtypeStructs), replicated over
+    `mesh`: what a program that returns its state replicated takes back as input, so that
+    ahead-of-time compiled chunks chain without a copy."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+        x.shape, x.dtype, weak_type=getattr(x, "weak_type", False), sharding=replicated(mesh)),
+        tree)
+
+
 def split_along(tree, mesh: Mesh, axis: int = 0):
     """Inside a compiled program: lay every leaf of `tree` out along dimension `axis`. On one
-    device there is nothing to split, and the constraint is left out: under vmap (the seed
-    trainer) XLA aborted compiling it late in a long process."""
+    device there is nothing to split, and the constraint is left out, so that a one-device
+    program is exactly the one it would be without a mesh."""
     if mesh.size == 1:
         return tree
     return jax.lax.with_sharding_constraint(tree, along(mesh, axis))

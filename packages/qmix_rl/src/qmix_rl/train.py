@@ -23,7 +23,7 @@ import optax
 from jax.sharding import Mesh
 
 from qmix_rl.config import PretrainConfig
-from qmix_rl.devices import check_divides, make_mesh, replicated, split_along
+from qmix_rl.devices import check_divides, make_mesh, replicated, replicated_shapes, split_along
 from qmix_rl.env import TeamEnv
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.memory import release_free_memory
@@ -292,9 +292,7 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
     or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
     exists: the compiler's transient heap is then handed back to the OS before the replay
     buffer is allocated, instead of staying resident on top of it."""
-    placed = template if trainer.mesh.size == 1 else jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False),
-                                       sharding=replicated(trainer.mesh)), template)
+    placed = template if trainer.mesh.size == 1 else replicated_shapes(template, trainer.mesh)
     compiled = trainer.run_updates.lower(placed, 1).compile()
     release_free_memory()
     return compiled
