@@ -14,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from qd_cli.main import app
+from qd_cli.run_cmd import bundled_presets
 
 runner = CliRunner()
 # The same sizes as tests/test_reevaluate.py, so the compiled re-evaluation is shared.
@@ -272,7 +273,7 @@ def test_run_refuses_a_bad_preset_before_starting(tmp_path):
     assert shown.exit_code == 0 and "[evolve]" in shown.output
 
 
-@pytest.mark.parametrize("name", ["demo", "gpu", "thesis"])
+@pytest.mark.parametrize("name", bundled_presets())
 def test_every_bundled_preset_parses(name, tmp_path):
     """Every stage's options are parsed before the run directory is touched: a preset that
     parses gets as far as refusing the existing --out."""

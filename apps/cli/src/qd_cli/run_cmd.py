@@ -42,7 +42,7 @@ def bundled_presets() -> list[str]:
 
 
 def resolve_preset(name: str) -> Path:
-    """A bundled preset name (demo, thesis) or a path to a TOML file."""
+    """A bundled preset name (demo, hour, gpu, thesis) or a path to a TOML file."""
     if (PRESET_DIR / f"{name}.toml").is_file() and not Path(name).suffix:
         return PRESET_DIR / f"{name}.toml"
     path = Path(name)
@@ -131,7 +131,7 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
 
 def run(
     ctx: typer.Context,
-    preset: str = typer.Option("demo", help="Bundled preset (demo, gpu, thesis) or a TOML file."),
+    preset: str = typer.Option("demo", help="Bundled preset (demo, hour, gpu, thesis) or a TOML file."),
     out: Optional[Path] = typer.Option(
         None, help="Directory for every stage's files; default runs/<preset name>."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
