@@ -187,7 +187,7 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
     cfg.validate()
     mesh = make_mesh() if mesh is None else mesh
     check_divides(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size)
-    # One device needs no placement (and the seed trainer vmaps these programs).
+    # One device needs no placement: its programs stay the ones they were without a mesh.
     everywhere = replicated(mesh) if mesh.size > 1 else None
     tx = make_optimizer(cfg)
     n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
