@@ -1,5 +1,6 @@
 """Behaviour-shaped seeds: the bonus measures what the descriptor measures, targets survive
-episode ends, and shaping moves a tiny team's movement share the way its target says."""
+episode ends, and shaping moves a tiny team's movement share and ally spread the way their
+targets say."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
-from qmix_rl.config import SeedsConfig
+from qmix_rl.config import QmixLossConfig, SeedsConfig
 from qmix_rl.shaping import (
     ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
 )
@@ -103,3 +104,42 @@ def test_shaping_moves_the_movement_share_toward_each_target(team_env):
     assert high > low + 0.2, after
     assert low < before[0, 0] - 0.2, (before, after)
 
+
+
+def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
+    """Two seeds of one tiny team, spread targets 0 and 1, the movement term all but off:
+    after a short training, on the same evaluation keys, the target-1 seed spreads out far
+    wider than the target-0 one, which ends tighter than the team started. Trained again with
+    the targets swapped and everything else the same, the two seeds swap: the target, not the
+    seed's keys, decides which one spreads.
+
+    The learner is myopic (gamma 0, unscaled rewards) so that a test's budget shows the
+    term's direction. (At gamma 0.99 and this budget both seeds spread out alike, as any team
+    that learns to live longer does.) The term with its sign flipped fails here."""
+    cfg = SeedsConfig(
+        targets=(0.5, 0.5), weight=1e-4, spread_targets=(0.0, 1.0), spread_weight=1.0,
+        train=tiny_config(num_envs=8, buffer_size=128, batch_size=16, gradient_steps=8,
+                          eps_start=0.3, eps_decay=0.3, total_steps=8 * 32 * 40, test_envs=32,
+                          loss=QmixLossConfig(gamma=0.0, reward_scale=1.0)))
+    nets = TeamNetworks(team_env.spec, TINY_NET)
+    params = nets.init(jax.random.PRNGKey(5))
+    trainer = make_seed_trainer(cfg, nets)
+    key = jax.random.PRNGKey(9)
+    start = jax.tree.map(lambda x: jnp.stack([x, x]), params)
+    _, before = jax.device_get(trainer.evaluate(start, key))
+
+    def trained_spreads(spread_targets):
+        states = trainer.init(jax.random.PRNGKey(1), params)
+        env_state = states.envs.env_state
+        env_state = env_state._replace(spread_target=jnp.broadcast_to(
+            jnp.asarray(spread_targets)[:, None], env_state.spread_target.shape))
+        states = states._replace(envs=states.envs._replace(env_state=env_state))
+        states, loss = trainer.run_updates(states, trainer.num_updates)
+        assert np.isfinite(np.asarray(loss)).all()
+        return jax.device_get(trainer.evaluate(states.params, key))[1][:, 1]
+
+    tight, wide = trained_spreads((0.0, 1.0))
+    assert wide > tight + 0.3, (before, tight, wide)
+    assert tight < before[0, 1] - 0.1, (before, tight, wide)
+    wide_now, tight_now = trained_spreads((1.0, 0.0))  # the same seeds, targets swapped
+    assert wide_now > tight_now + 0.3, (wide_now, tight_now)
