@@ -105,7 +105,6 @@ def test_shaping_moves_the_movement_share_toward_each_target(team_env):
     assert low < before[0, 0] - 0.2, (before, after)
 
 
-
 def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
     """Two seeds of one tiny team, spread targets 0 and 1, the movement term all but off:
     after a short training, on the same evaluation keys, the target-1 seed spreads out far
