@@ -126,12 +126,12 @@ def main() -> None:
 
     t0 = time.perf_counter()
     repertoire, emitter_state, key, _ = jax.block_until_ready(
-        run_chunk(repertoire, emitter_state, key, 1))
+        run_chunk(repertoire, emitter_state, key, 1, 0))
     t_first = time.perf_counter() - t0  # one iteration, warming up
 
     t0 = time.perf_counter()
     repertoire, emitter_state, key, m = jax.block_until_ready(
-        run_chunk(repertoire, emitter_state, key, a.iterations))
+        run_chunk(repertoire, emitter_state, key, a.iterations, 1))
     per_iteration = (time.perf_counter() - t0) / a.iterations
     rss_loop = max(peak_gib(), peak_before if a.replay_from else 0.0)  # the loop alone
     buffer = emitter_state.emitter_states[0].buffer

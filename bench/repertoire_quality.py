@@ -9,9 +9,10 @@ QD score. Compare approaches back to back on the same machine, at the same budge
 
 An approach is its seed policies (`--seed-policy`, repeatable; default builtin:2s3z), the
 offspring mix (`--batch-size`, `--pg-offspring`), the scoring envs per offspring
-(`--num-envs`), and optionally `--train-seeds STEPS`: a
-`qd seeds` run from builtin:2s3z inside the budget, its seeds added to the others. The
-thesis' MAP-Elites is the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
+(`--num-envs`), the re-scoring of elites (`--rescore-every`, `--rescore-envs`), the replay
+size (`--buffer-episodes`), and optionally `--train-seeds STEPS`: a `qd seeds` run from
+builtin:2s3z inside the budget, its seeds added to the others. The thesis' MAP-Elites is
+the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
 
     uv run python bench/repertoire_quality.py --budget-s 240
     uv run python bench/repertoire_quality.py --budget-s 240 --seed-policy builtin:2s3z_seeds \
@@ -62,6 +63,10 @@ def main() -> None:
     ap.add_argument("--pg-offspring", type=int, default=3)
     ap.add_argument("--random-init", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=16, help="scoring envs per offspring")
+    ap.add_argument("--rescore-every", type=int, default=0,
+                    help="iterations between re-scorings of every elite (0: never)")
+    ap.add_argument("--rescore-envs", type=int, default=32)
+    ap.add_argument("--buffer-episodes", type=int, default=EmitterConfig().buffer_episodes)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -82,9 +87,10 @@ def main() -> None:
     seeds, network = load_seed_policies(refs, "2s3z")
     cfg = EvolveConfig(
         total_steps=10**12, num_envs=args.num_envs, random_init=args.random_init,
-        seed=args.seed, chunk_iterations=5,
-        network=network, emitter=EmitterConfig(
-            pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring))
+        seed=args.seed, chunk_iterations=5, rescore_every=args.rescore_every,
+        rescore_envs=args.rescore_envs, network=network, emitter=EmitterConfig(
+            pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring,
+            buffer_episodes=args.buffer_episodes))
     ev = make_evolution(cfg)
     k_pop, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
     population = initial_population(ev.nets, cfg.random_init, seeds, k_pop)
@@ -96,7 +102,8 @@ def main() -> None:
     reeval = ReevaluationConfig(num_envs=args.reeval_envs)
     print(f"seeds {refs} ({len(seeds)} policies), {args.num_envs} scoring envs, batch "
           f"{args.batch_size} "
-          f"({args.pg_offspring} PG), random init {args.random_init}, budget "
+          f"({args.pg_offspring} PG), random init {args.random_init}, re-scoring every "
+          f"{args.rescore_every} it on {args.rescore_envs} envs, budget "
           f"{args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs", flush=True)
     print("elapsed_s,iterations,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
     iteration, marks = 0, [args.budget_s * (i + 1) / args.checkpoints
@@ -104,7 +111,7 @@ def main() -> None:
     for mark in marks:
         while time.perf_counter() - start - paused < mark:
             repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key,
-                                                                cfg.chunk_iterations)
+                                                                cfg.chunk_iterations, iteration)
             jax.block_until_ready(repertoire)
             iteration += cfg.chunk_iterations
         elapsed = time.perf_counter() - start - paused

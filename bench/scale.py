@@ -66,9 +66,10 @@ def measure(devices: int, size: str, iterations: int, updates: int) -> dict:
     run_chunk = compile_chunks(ev, shapes[0], shapes[1], key)
     repertoire, emitter_state, _ = ev.init(population, k_init)
     repertoire, emitter_state, key, _ = jax.block_until_ready(
-        run_chunk(repertoire, emitter_state, key, iterations))  # warm-up
+        run_chunk(repertoire, emitter_state, key, iterations, 0))  # warm-up
     start = time.perf_counter()
-    jax.block_until_ready(run_chunk(repertoire, emitter_state, key, iterations))
+    jax.block_until_ready(run_chunk(repertoire, emitter_state, key, iterations,
+                                    iterations))
     evolve_s = (time.perf_counter() - start) / iterations
     evolve_steps = cfg.env_steps_per_iteration(ev.team_env.spec.max_steps)
     del repertoire, emitter_state

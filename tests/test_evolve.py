@@ -18,17 +18,21 @@ from safetensors.numpy import load_file
 from conftest import TINY_NET
 from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import QmixPGEmitter, ga_variation
-from qd_core.evolve import initial_population, make_evolution
+from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution
 from qmix_rl.devices import make_mesh
 from qd_core.grid import cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
+from qd_core.scoring import score_team_fitness
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
 
 CFG = EvolveConfig(
     num_envs=2, random_init=3, network=TINY_NET, chunk_iterations=2, checkpoint_every=2,
     total_steps=4 * 2 * 100 * 6,  # 6 iterations of batch 4 x 2 envs x 100 steps
+    # Re-scored after iterations 3 and 6: one inside a chunk before the kill-and-resume
+    # test's kill (after iteration 4), one after it.
+    rescore_every=3, rescore_envs=4,
     emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
                           minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3),
 )
@@ -38,6 +42,7 @@ CLI_ARGS = [
     "--mixer-hypernet-hidden", "16", "--chunk-iterations", "2", "--checkpoint-every", "2",
     "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
     "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
+    "--rescore-every", "3", "--rescore-envs", "4",
 ]
 
 
@@ -122,7 +127,7 @@ def test_iso_line_offspring_differ_by_the_expected_scale():
 def test_iterations_are_deterministic_and_only_improve_cells(started, evolution):
     _, _, _, (repertoire, emitter_state, _) = started
     runs = [evolution.run_iterations(copy(repertoire), copy(emitter_state),
-                                     jax.random.PRNGKey(7), 2) for _ in range(2)]
+                                     jax.random.PRNGKey(7), 2, 0) for _ in range(2)]
     (a, _, ka, ma), (b, _, kb, mb) = runs
     for x, y in zip(jax.tree.leaves((a, ka, ma)), jax.tree.leaves((b, kb, mb))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -132,9 +137,42 @@ def test_iterations_are_deterministic_and_only_improve_cells(started, evolution)
     assert float(ma["coverage"][1]) == np.isfinite(after).mean() * 100
     # A different key gives a different search.
     c, *_ = evolution.run_iterations(copy(repertoire), copy(emitter_state),
-                                     jax.random.PRNGKey(8), 2)
+                                     jax.random.PRNGKey(8), 2, 0)
     assert not all(np.array_equal(np.asarray(x), np.asarray(y))
                    for x, y in zip(jax.tree.leaves(a.genotypes), jax.tree.leaves(c.genotypes)))
+
+
+def test_rescoring_averages_each_elites_scores_and_deflates_a_lucky_one(started, evolution):
+    _, _, _, (repertoire, _, _) = started
+    fitness = np.array(repertoire.fitnesses).reshape(-1)
+    filled = np.flatnonzero(np.isfinite(fitness))
+    scored = np.asarray(repertoire.extra_scores[SCORED_ENVS]).reshape(-1)
+    assert np.all(scored[filled] == CFG.num_envs)
+    # A lucky elite: a stored fitness above eq 3.2's maximum of 3.0.
+    lucky = filled[0]
+    fitness[lucky] = 10.0
+    repertoire = repertoire.replace(
+        fitnesses=jnp.asarray(fitness).reshape(repertoire.fitnesses.shape))
+    key = jax.random.PRNGKey(3)
+    after, key_after = evolution.rescore(copy(repertoire), key)
+
+    new = np.asarray(after.fitnesses).reshape(-1)
+    n, m = CFG.num_envs, CFG.rescore_envs
+    # Each elite's fresh score: eq 3.2 over m envs from its own key of the split.
+    keys = jax.random.split(jax.random.split(key)[1], fitness.size)
+    for cell in filled:
+        genotype = jax.tree.map(lambda x: x[cell], repertoire.genotypes)
+        fresh = float(score_team_fitness(evolution.team_env, evolution.nets, genotype,
+                                         keys[cell], m))
+        assert new[cell] == pytest.approx((n * fitness[cell] + m * fresh) / (n + m), abs=1e-5)
+    assert new[lucky] <= (n * 10.0 + m * 3.0) / (n + m)
+    assert np.all(np.isneginf(new[~np.isfinite(fitness)]))  # empty cells stay empty
+    now_scored = np.asarray(after.extra_scores[SCORED_ENVS]).reshape(-1)
+    np.testing.assert_array_equal(now_scored[filled], n + m)
+    for x, y in zip(jax.tree.leaves((after.genotypes, after.descriptors)),
+                    jax.tree.leaves((repertoire.genotypes, repertoire.descriptors))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.array_equal(np.asarray(key_after), np.asarray(key))  # the key moves on
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,10 @@ def evolve(
     total_steps: str = typer.Option(
         format_count(_D.total_steps), help="Env steps (iterations x batch x envs x 100). On --resume, extends the run."),
     num_envs: int = typer.Option(_D.num_envs, help="Scoring envs per offspring, one episode each."),
+    rescore_every: int = typer.Option(
+        _D.rescore_every, help="Iterations between re-scorings of every elite on fresh envs, its "
+                               "fitness then the mean of all its scores (0: never, as the thesis)."),
+    rescore_envs: int = typer.Option(_D.rescore_envs, help="Fresh envs per elite at each re-scoring."),
     batch_size: int = typer.Option(_E.batch_size, help="Offspring per iteration (PG + GA)."),
     pg_offspring: int = typer.Option(
         _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
@@ -127,6 +131,7 @@ def evolve(
             cfg = EvolveConfig(
                 scenario=scenario, total_steps=steps, num_envs=num_envs,
                 random_init=random_init, seed=seed, checkpoint_every=checkpoint_every,
+                rescore_every=rescore_every, rescore_envs=rescore_envs,
                 chunk_iterations=chunk_iterations, network=network,
                 emitter=EmitterConfig(
                     pg_offspring=pg_offspring, ga_offspring=batch_size - pg_offspring,

@@ -44,6 +44,12 @@ class EvolveConfig:
     total_steps: int = 100_000_000  # env steps = iterations x batch x num_envs x max_steps
     num_envs: int = 16  # scoring envs per offspring, one episode each
     random_init: int = 5  # random genotypes in the initial population (besides seeds)
+    # Every `rescore_every` iterations each elite is scored again on `rescore_envs` fresh envs
+    # and its stored fitness becomes the mean of all its scores, weighted by their envs: a
+    # team kept for one lucky score loses that luck, and a stronger challenger can take its
+    # cell. 0 never re-scores (the thesis).
+    rescore_every: int = 0
+    rescore_envs: int = 32
     seed: int = 0
     checkpoint_every: int = 100  # iterations between saves of the full run state
     chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
@@ -74,6 +80,11 @@ class EvolveConfig:
         if e.pg_offspring < 0 or e.ga_offspring < 0:
             raise ValueError(
                 f"offspring counts cannot be negative (pg {e.pg_offspring}, ga {e.ga_offspring})"
+            )
+        if self.rescore_every < 0 or self.rescore_envs <= 0:
+            raise ValueError(
+                f"rescore_every must be >= 0 (0: never) and rescore_envs positive, got "
+                f"{self.rescore_every} and {self.rescore_envs}"
             )
         if self.random_init < 0:
             raise ValueError(f"random_init cannot be negative, got {self.random_init}")

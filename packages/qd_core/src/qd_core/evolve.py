@@ -15,13 +15,14 @@ from typing import Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
+from qdax.core.containers.mapelites_repertoire import MapElitesRepertoire
 from qdax.core.map_elites import MAPElites
 from qdax.utils.metrics import default_qd_metrics
 
 from qd_core.config import EvolveConfig
 from qd_core.emitters import episodes_to_segments, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
-from qd_core.scoring import score_team
+from qd_core.scoring import score_team, score_team_fitness
 from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
@@ -29,6 +30,8 @@ from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import Record, greedy_rollout
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), SPEC "QD part"
+# Per cell, the envs its elite's stored fitness was averaged over (kept when re-scoring).
+SCORED_ENVS = "scored_envs"
 METRIC_NAMES = ("coverage", "max_fitness", "qd_score")
 
 
@@ -38,12 +41,17 @@ class Evolution(NamedTuple):
     mesh: Mesh  # offspring and their scoring are split over it; the state is replicated
     # (population, key) -> (repertoire, emitter_state, metrics)
     init: Callable
-    # (repertoire, emitter_state, key, n) -> (repertoire, emitter_state, key, metrics); n is
-    # traced, so one compiled program serves every chunk length; metrics have
-    # `chunk_iterations` entries of which the first n are filled. Donates its state.
+    # (repertoire, emitter_state, key, n, iteration) -> (repertoire, emitter_state, key,
+    # metrics): iterations iteration+1 .. iteration+n. n and iteration are traced, so one
+    # compiled program serves every chunk; metrics have `chunk_iterations` entries of which
+    # the first n are filled. Donates its state.
     run_iterations: Callable
     # (genotypes, key) -> (fitness, descriptors, extra_scores)
     score: Callable
+    # (repertoire, key) -> (repertoire, key): every elite scored again on cfg.rescore_envs
+    # fresh envs, its fitness the env-weighted mean of its scores; what run_iterations does
+    # every cfg.rescore_every iterations (needs a repertoire made with rescore_every > 0).
+    rescore: Callable
 
 
 def stack_genotypes(genotypes: Sequence[TeamParams]) -> TeamParams:
@@ -92,7 +100,41 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         # population need not, and is padded with copies whose scores are dropped.
         padded = pad_to_multiple((genotypes, keys), n, mesh.size)
         scores, episodes = jax.tree.map(lambda x: x[:n], score_split(*padded))
-        return scores.fitness, scores.descriptors, {"episodes": episodes}
+        return scores.fitness, scores.descriptors, {
+            "episodes": episodes, SCORED_ENVS: jnp.full((n,), cfg.num_envs, jnp.int32)}
+
+    def rescore_local(genotypes: TeamParams, keys):
+        return jax.vmap(lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))(
+            genotypes, keys)
+
+    rescore_split = jax.shard_map(rescore_local, mesh=mesh, in_specs=PartitionSpec(AXIS),
+                                  out_specs=PartitionSpec(AXIS), check_vma=False)
+
+    def rescore(repertoire: MapElitesRepertoire, key):
+        """Score every elite again on fresh envs; its fitness becomes the env-weighted mean
+        of all its scores. Cells, descriptors and genotypes stay. Empty cells are scored
+        too (fixed shapes) and stay empty."""
+        cells = repertoire.fitnesses.shape[0]
+        key, k_rescore = jax.random.split(key)
+        keys = jax.random.split(k_rescore, cells)
+        padded = pad_to_multiple((repertoire.genotypes, keys), cells, mesh.size)
+        fresh = rescore_split(*padded)[:cells].reshape(repertoire.fitnesses.shape)
+        scored = repertoire.extra_scores[SCORED_ENVS].reshape(repertoire.fitnesses.shape)
+        filled = jnp.isfinite(repertoire.fitnesses)
+        weight = scored / (scored + cfg.rescore_envs)
+        fitnesses = jnp.where(
+            filled, weight * repertoire.fitnesses + (1 - weight) * fresh, -jnp.inf)
+        scored = jnp.where(filled, scored + cfg.rescore_envs, scored)
+        extra = {**repertoire.extra_scores,
+                 SCORED_ENVS: scored.reshape(repertoire.extra_scores[SCORED_ENVS].shape)}
+        return repertoire.replace(fitnesses=fitnesses, extra_scores=extra), key
+
+    def init_repertoire(genotypes, fitnesses, descriptors, centroids, extra_scores):
+        # QDax's MAPElites passes extra_scores positionally, where MapElitesRepertoire.init
+        # takes it by keyword only.
+        return MapElitesRepertoire.init(
+            genotypes, fitnesses, descriptors, centroids, extra_scores=extra_scores,
+            keys_extra_scores=(SCORED_ENVS,) if cfg.rescore_every else ())
 
     # One scored episode in the buffer's layout sizes the replay buffer.
     probe = jax.eval_shape(
@@ -109,6 +151,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         scoring_function=scoring_function,
         emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh),
         metrics_function=partial(default_qd_metrics, qd_offset=QD_OFFSET),
+        repertoire_init=init_repertoire,
     )
     centroids = grid_centroids(GRID_SHAPE)
     # Everything a program returns is replicated: every process holds the whole state, so
@@ -120,7 +163,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         return map_elites.init(population, centroids, key)
 
     @partial(jax.jit, donate_argnums=(0, 1), out_shardings=everywhere)
-    def run_iterations(repertoire, emitter_state, key, n):
+    def run_iterations(repertoire, emitter_state, key, n, iteration):
         metrics = {m: jnp.full((cfg.chunk_iterations,), jnp.nan) for m in METRIC_NAMES}
 
         def body(i, carry):
@@ -128,13 +171,21 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
             (repertoire, emitter_state, key), m = map_elites.scan_update(
                 (repertoire, emitter_state, key), None
             )
+            if cfg.rescore_every:
+                # By the run's own iteration count, so that chunking and resuming do not
+                # move the re-scorings.
+                due = (iteration + i + 1) % cfg.rescore_every == 0
+                repertoire, key = jax.lax.cond(due, rescore, lambda r, k: (r, k),
+                                               repertoire, key)
+                m = default_qd_metrics(repertoire, QD_OFFSET)
             metrics = {k: v.at[i].set(m[k]) for k, v in metrics.items()}
             return repertoire, emitter_state, key, metrics
 
         return jax.lax.fori_loop(0, n, body, (repertoire, emitter_state, key, metrics))
 
     return Evolution(team_env, nets, mesh, init, run_iterations,
-                     jax.jit(scoring_function, out_shardings=everywhere))
+                     jax.jit(scoring_function, out_shardings=everywhere),
+                     jax.jit(rescore, out_shardings=everywhere))
 
 
 _COMPILED_CHUNKS: dict = {}
@@ -154,7 +205,7 @@ def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
         # Laid out as run_iterations returns them (replicated), so that chunk after chunk
         # takes its own outputs without a copy.
         placed = replicated_shapes((repertoire, emitter_state, key), ev.mesh)
-        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(*placed, 1).compile()
+        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(*placed, 1, 0).compile()
         release_free_memory()
     return _COMPILED_CHUNKS[signature]
 

@@ -183,7 +183,8 @@ def run_evolution(
     while iteration < total:
         next_checkpoint = (iteration // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         n = min(cfg.chunk_iterations, next_checkpoint - iteration, total - iteration)
-        repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key, n)
+        repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key, n,
+                                                             iteration)
         metrics = {k: np.asarray(v)[:n] for k, v in metrics.items()}
         now = wall()
         for i in range(n):

@@ -22,7 +22,8 @@ from qmix_rl.rollout import (
     SPREAD_SCALE, EpisodeStats, Record, Transitions, behaviour_descriptors, greedy_rollout,
 )
 
-__all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team"]
+__all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team",
+           "score_team_fitness"]
 
 
 class Scores(NamedTuple):
@@ -53,3 +54,11 @@ def score_team(
         descriptors=descriptors_from_stats(result.stats),
     )
     return scores, result.transitions
+
+
+def score_team_fitness(
+    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int
+) -> jax.Array:
+    """Eq 3.2 of one genotype over `num_envs` fresh envs, recording no episodes."""
+    result = greedy_rollout(team_env, nets, params, key, num_envs)
+    return fitness_from_stats(result.stats, team_env.spec.num_agents)
