@@ -2,7 +2,8 @@
 
 `repertoire.safetensors` (format "qd_core.repertoire", version 2), one row per grid cell:
   genotype/agent/...  genotype/mixer/...   each team's parameters, leading axis = cell
-  fitness (C,)        -inf for an empty cell
+  fitness (C,)        eq 3.2 of the stored elite (with re-scoring, the env-weighted mean
+                      of its scores); -inf for an empty cell
   descriptor (C, 2)   movement share, ally spread of the stored elite
   centroid (C, 2)     the cell's centre; cell index = col + 10 * row
 metadata: format, format_version, package_version, scenario, spec, network, config (JSON),
