@@ -161,7 +161,7 @@ def test_rescoring_averages_each_elites_scores_and_deflates_a_lucky_one(started,
     # Each elite's fresh score: eq 3.2 over m envs from its own key of the split.
     keys = jax.random.split(jax.random.split(key)[1], fitness.size)
     for cell in filled:
-        genotype = jax.tree.map(lambda x: x[cell], repertoire.genotypes)
+        genotype = jax.tree.map(lambda x, c=cell: x[c], repertoire.genotypes)
         fresh = float(score_team_fitness(evolution.team_env, evolution.nets, genotype,
                                          keys[cell], m))
         assert new[cell] == pytest.approx((n * fitness[cell] + m * fresh) / (n + m), abs=1e-5)

@@ -164,7 +164,10 @@ def evolve(
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
         f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
         f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG), hidden "
-        f"{cfg.network.hidden_size}, seeds: {', '.join(seed_refs) or 'none'}, on "
+        f"{cfg.network.hidden_size}, "
+        + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
+           if cfg.rescore_every else "")
+        + f"seeds: {', '.join(seed_refs) or 'none'}, on "
         f"{describe_mesh(mesh)}; writing to {out}"
     )
     columns = (
