@@ -84,41 +84,41 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
 
-    def score_local(genotypes: TeamParams, keys):
-        return jax.vmap(lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs))(
-            genotypes, keys)
+    def each_genotype(score_one: Callable) -> Callable:
+        """score_one(params, key) as (genotypes, key) -> its results stacked, one key of the
+        split per genotype. Each device scores whole genotypes: a genotype's episodes,
+        fitness and descriptors are computed as on one device, whatever the device count."""
+        split = jax.shard_map(jax.vmap(score_one), mesh=mesh, in_specs=PartitionSpec(AXIS),
+                              out_specs=PartitionSpec(AXIS), check_vma=False)
 
-    # Each device scores whole genotypes: a genotype's episodes, fitness and descriptors
-    # are computed as on one device, whatever the device count.
-    score_split = jax.shard_map(score_local, mesh=mesh, in_specs=PartitionSpec(AXIS),
-                                out_specs=PartitionSpec(AXIS), check_vma=False)
+        def score_all(genotypes: TeamParams, key):
+            n = jax.tree.leaves(genotypes)[0].shape[0]
+            keys = jax.random.split(key, n)
+            # An iteration's batch divides the device count (make_evolution checks); the
+            # initial population and the grid need not, and are padded with copies whose
+            # scores are dropped.
+            padded = pad_to_multiple((genotypes, keys), n, mesh.size)
+            return jax.tree.map(lambda x: x[:n], split(*padded))
+        return score_all
+
+    score_offspring = each_genotype(
+        lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs))
+    score_elites_again = each_genotype(
+        lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
-        keys = jax.random.split(key, n)
-        # An iteration's batch divides the device count (make_evolution checks); the initial
-        # population need not, and is padded with copies whose scores are dropped.
-        padded = pad_to_multiple((genotypes, keys), n, mesh.size)
-        scores, episodes = jax.tree.map(lambda x: x[:n], score_split(*padded))
+        scores, episodes = score_offspring(genotypes, key)
         return scores.fitness, scores.descriptors, {
             "episodes": episodes, SCORED_ENVS: jnp.full((n,), cfg.num_envs, jnp.int32)}
-
-    def rescore_local(genotypes: TeamParams, keys):
-        return jax.vmap(lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))(
-            genotypes, keys)
-
-    rescore_split = jax.shard_map(rescore_local, mesh=mesh, in_specs=PartitionSpec(AXIS),
-                                  out_specs=PartitionSpec(AXIS), check_vma=False)
 
     def rescore(repertoire: MapElitesRepertoire, key):
         """Score every elite again on fresh envs; its fitness becomes the env-weighted mean
         of all its scores. Cells, descriptors and genotypes stay. Empty cells are scored
         too (fixed shapes) and stay empty."""
-        cells = repertoire.fitnesses.shape[0]
         key, k_rescore = jax.random.split(key)
-        keys = jax.random.split(k_rescore, cells)
-        padded = pad_to_multiple((repertoire.genotypes, keys), cells, mesh.size)
-        fresh = rescore_split(*padded)[:cells].reshape(repertoire.fitnesses.shape)
+        fresh = score_elites_again(repertoire.genotypes, k_rescore).reshape(
+            repertoire.fitnesses.shape)
         scored = repertoire.extra_scores[SCORED_ENVS].reshape(repertoire.fitnesses.shape)
         filled = jnp.isfinite(repertoire.fitnesses)
         weight = scored / (scored + cfg.rescore_envs)
