@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from conftest import TINY_NET
 from qd_cli.main import app
 from qd_core.run import load_seed_policies
-from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
+from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, resolve_policy_path
 
 runner = CliRunner()
 TINY_SEEDS = ["--total-steps", "512", "--num-envs", "4", "--buffer-size", "16",
@@ -77,12 +77,13 @@ def test_bad_seeds_options_fail_cleanly(args, message, tmp_path):
 def test_the_bundled_seeds_load_as_a_directory_of_the_bundled_size():
     params, network = load_seed_policies(["builtin:2s3z_seeds"], "2s3z")
     builtin = load_policy_checkpoint("builtin:2s3z")
-    assert len(params) == 37 and network == builtin.network
+    assert len(params) == 42 and network == builtin.network
     folder = builtin.path.parent / "2s3z_seeds"
     table = pd.read_csv(folder / "seeds.csv")
-    assert table["file"].tolist() == [f"seed_{i}.safetensors" for i in range(37)]
-    for _, run in table.groupby("init_policy"):  # each round ordered by target, as made
+    assert table["file"].tolist() == [f"seed_{i}.safetensors" for i in range(42)]
+    for ref, run in table.groupby("init_policy"):  # each round ordered by target, as made
         assert run["target_movement_share"].is_monotonic_increasing
+        assert resolve_policy_path(ref).is_file(), ref  # its starting team ships with it
     for r in table.itertuples():  # the table says what each file's own metadata says
         extra = load_policy_checkpoint(folder / r.file).extra
         assert extra["init_policy"] == r.init_policy
