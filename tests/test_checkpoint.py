@@ -6,6 +6,7 @@ import pytest
 
 from conftest import TINY_NET, tiny_config
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, params_to_tensors, save_policy
+from qmix_rl.fileio import load_safetensors, save_safetensors
 from qmix_rl.policy import load_policy
 from qmix_rl.pretrain import POLICY_FILE, run_pretraining
 
@@ -34,6 +35,24 @@ def test_wrong_scenario_is_refused(saved):
 def test_wrong_network_sizes_are_refused(saved):
     with pytest.raises(CheckpointError, match="network sizes"):
         load_policy_checkpoint(saved, network=TINY_NET.__class__(hidden_size=64))
+
+
+@pytest.mark.parametrize("change", ["mis-shaped", "missing", "float64"])
+def test_tensors_that_do_not_fit_the_metadata_are_refused(saved, tmp_path, change):
+    # A file with an intact checksum whose tensors differ from the network its metadata
+    # describes, checked against shapes traced from that description.
+    tensors, meta = load_safetensors(saved, "policy checkpoint")
+    name = sorted(tensors)[0]
+    if change == "mis-shaped":
+        tensors[name] = np.zeros((*tensors[name].shape, 2), tensors[name].dtype)
+    elif change == "missing":
+        del tensors[name]
+    else:
+        tensors[name] = tensors[name].astype(np.float64)
+    path = tmp_path / "policy.safetensors"
+    save_safetensors(path, tensors, meta)
+    with pytest.raises(CheckpointError, match="does not hold the parameters its metadata"):
+        load_policy_checkpoint(path, scenario="2s3z")
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "flip_header"])

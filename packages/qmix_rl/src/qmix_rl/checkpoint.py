@@ -12,6 +12,7 @@ shapes, so a file from another config is refused rather than half-used.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any, Optional
@@ -23,7 +24,7 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 
 from qmix_rl import __version__
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamEnv, TeamSpec
+from qmix_rl.env import TeamSpec, scenario_spec
 from qmix_rl.fileio import (
     FileFormatError, SafetensorsReader, load_safetensors, read_metadata, save_safetensors,
 )
@@ -46,6 +47,17 @@ def flatten_tree(tree: Any, prefix: str) -> dict[str, np.ndarray]:
 
 def params_to_tensors(params: TeamParams) -> dict[str, np.ndarray]:
     return {**flatten_tree(params.agent, "agent"), **flatten_tree(params.mixer, "mixer")}
+
+
+@functools.lru_cache(maxsize=None)
+def parameter_shapes(spec: TeamSpec, net: NetworkConfig) -> dict[str, tuple]:
+    """Tensor name -> (shape, dtype) of a policy's parameters, as `params_to_tensors` names
+    them. Traced once per sizes: initialising eagerly costs about half a second per
+    checkpoint, and a run loads dozens of seeds."""
+    tree = jax.eval_shape(TeamNetworks(spec, net).init, jax.random.PRNGKey(0))
+    flat = {**{f"agent/{k}": v for k, v in flatten_dict(tree.agent, sep="/").items()},
+            **{f"mixer/{k}": v for k, v in flatten_dict(tree.mixer, sep="/").items()}}
+    return {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in flat.items()}
 
 
 def tensors_to_params(tensors: dict[str, np.ndarray]) -> TeamParams:
@@ -175,14 +187,13 @@ def load_policy_checkpoint(
             f"{str(path)!r} has network sizes {net.__dict__}, which differ from the "
             f"requested {network.__dict__}"
         )
-    team_env = TeamEnv(spec.scenario)
-    if team_env.spec != spec:
+    built = scenario_spec(spec.scenario)
+    if built != spec:
         raise CheckpointError(
             f"{str(path)!r} expects env sizes {spec.to_dict()} but this SMAX build gives "
-            f"{team_env.spec.to_dict()}"
+            f"{built.to_dict()}"
         )
-    expected = params_to_tensors(TeamNetworks(spec, net).init(jax.random.PRNGKey(0)))
-    expected_shapes = {k: (v.shape, v.dtype) for k, v in expected.items()}
+    expected_shapes = parameter_shapes(spec, net)
     got_shapes = {k: (v.shape, v.dtype) for k, v in tensors.items()}
     if expected_shapes != got_shapes:
         missing = sorted(set(expected_shapes) - set(got_shapes))

@@ -3,6 +3,7 @@ the world state for the mixer and availability masks, as plain arrays instead of
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -90,8 +91,11 @@ class TeamEnv:
         self.num_agents = len(self.agents)
         self.raw_obs_size = max(self.env.observation_space(a).shape[0] for a in self.agents)
         self.num_actions = max(self.env.action_space(a).n for a in self.agents)
-        _, state = self.env.reset(jax.random.PRNGKey(0))
-        self.state_size = int(self.env.get_world_state(state).shape[-1])
+        # Traced for its shape only: running SMAX's reset eagerly compiles several of its
+        # jitted helpers, about a second per TeamEnv, and every loaded checkpoint makes one.
+        world = jax.eval_shape(lambda k: self.env.get_world_state(self.env.reset(k)[1]),
+                               jax.random.PRNGKey(0))
+        self.state_size = int(world.shape[-1])
         self.spec = TeamSpec(
             scenario=scenario,
             num_agents=self.num_agents,
@@ -173,3 +177,10 @@ class TeamEnv:
             reward,
             dones["__all__"],
         )
+
+
+@functools.lru_cache(maxsize=None)
+def scenario_spec(scenario: str) -> TeamSpec:
+    """The TeamSpec that this SMAX build gives `scenario` (what a loaded checkpoint must
+    match); built once per scenario and process."""
+    return TeamEnv(scenario).spec
