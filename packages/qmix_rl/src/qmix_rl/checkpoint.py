@@ -40,13 +40,14 @@ class CheckpointError(FileFormatError):
     """A checkpoint that is missing, damaged, or does not fit what it is used for."""
 
 
-def flatten_tree(tree: Any, prefix: str) -> dict[str, np.ndarray]:
-    flat = flatten_dict(jax.device_get(tree), sep="/")
-    return {f"{prefix}/{k}": np.asarray(v) for k, v in flat.items()}
+def _named_leaves(params: TeamParams) -> dict[str, Any]:
+    """A policy's parameter leaves under their tensor names ("agent/...", "mixer/...")."""
+    return {f"{part}/{k}": v for part in ("agent", "mixer")
+            for k, v in flatten_dict(getattr(params, part), sep="/").items()}
 
 
 def params_to_tensors(params: TeamParams) -> dict[str, np.ndarray]:
-    return {**flatten_tree(params.agent, "agent"), **flatten_tree(params.mixer, "mixer")}
+    return {k: np.asarray(v) for k, v in _named_leaves(jax.device_get(params)).items()}
 
 
 @functools.lru_cache(maxsize=None)
@@ -55,9 +56,7 @@ def parameter_shapes(spec: TeamSpec, net: NetworkConfig) -> dict[str, tuple]:
     them. Traced once per sizes: initialising eagerly costs about half a second per
     checkpoint, and a run loads dozens of seeds."""
     tree = jax.eval_shape(TeamNetworks(spec, net).init, jax.random.PRNGKey(0))
-    flat = {**{f"agent/{k}": v for k, v in flatten_dict(tree.agent, sep="/").items()},
-            **{f"mixer/{k}": v for k, v in flatten_dict(tree.mixer, sep="/").items()}}
-    return {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in flat.items()}
+    return {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in _named_leaves(tree).items()}
 
 
 def tensors_to_params(tensors: dict[str, np.ndarray]) -> TeamParams:
