@@ -33,6 +33,7 @@ CFG = EvolveConfig(
     # Re-scored after iterations 3 and 6: one inside a chunk before the kill-and-resume
     # test's kill (after iteration 4), one after it.
     rescore_every=3, rescore_envs=4,
+    confirm_envs=4,  # every iteration's entrants scored again, resumed or not
     emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
                           minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3),
 )
@@ -42,7 +43,7 @@ CLI_ARGS = [
     "--mixer-hypernet-hidden", "16", "--chunk-iterations", "2", "--checkpoint-every", "2",
     "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
     "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
-    "--rescore-every", "3", "--rescore-envs", "4",
+    "--rescore-every", "3", "--rescore-envs", "4", "--confirm-envs", "4",
 ]
 
 
@@ -173,6 +174,46 @@ def test_rescoring_averages_each_elites_scores_and_deflates_a_lucky_one(started,
                     jax.tree.leaves((repertoire.genotypes, repertoire.descriptors))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert not np.array_equal(np.asarray(key_after), np.asarray(key))  # the key moves on
+
+
+def test_confirmation_judges_entrants_on_both_scores_and_keeps_a_stronger_elite(
+        started, evolution):
+    _, population, _, (repertoire, _, _) = started
+    stored = np.array(repertoire.fitnesses).reshape(-1)
+    held, empty = np.flatnonzero(np.isfinite(stored))[0], np.flatnonzero(~np.isfinite(stored))[0]
+    stored[held] = 2.0  # a strong elite
+    repertoire = repertoire.replace(
+        fitnesses=jnp.asarray(stored).reshape(repertoire.fitnesses.shape))
+    offspring = jax.tree.map(lambda x: x[:3], population)
+    centroids = np.asarray(repertoire.centroids)
+    descriptors = jnp.asarray(centroids[[empty, held, held]])
+    # A lucky score (above eq 3.2's maximum of 3.0) for an empty cell, a loser, and a
+    # challenger just above the elite.
+    first = jnp.array([10.0, -100.0, 2.01])
+    n, m = CFG.num_envs, CFG.confirm_envs
+    extra = {SCORED_ENVS: jnp.full((3,), n, jnp.int32)}
+    key = jax.random.PRNGKey(11)
+    fitness, extra_after = evolution.confirm(repertoire, first, descriptors, extra,
+                                             offspring, key)
+
+    keys = jax.random.split(key, 3)  # one per genotype, as the batch is scored
+    fresh = [float(score_team_fitness(evolution.team_env, evolution.nets,
+                                      jax.tree.map(lambda x, i=i: x[i], offspring), keys[i], m))
+             for i in range(3)]
+    assert fresh[2] < 1.9  # a tiny random team: far weaker than the elite it challenges
+    fitness = np.asarray(fitness)
+    assert fitness[0] == pytest.approx((n * 10.0 + m * fresh[0]) / (n + m), abs=1e-5)
+    assert fitness[1] == -100.0  # not entering: not scored again
+    assert fitness[2] == pytest.approx((n * 2.01 + m * fresh[2]) / (n + m), abs=1e-5)
+    np.testing.assert_array_equal(np.asarray(extra_after[SCORED_ENVS]), [n + m, n, n + m])
+    added = repertoire.add(offspring, descriptors, jnp.asarray(fitness), extra_after)
+    after = np.asarray(added.fitnesses).reshape(-1)
+    assert after[held] == 2.0  # the lucky challenger did not displace it
+    assert after[empty] == pytest.approx(fitness[0])
+    # With no entrant (all below a filled cell's elite), nothing is scored again.
+    none, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0),
+                                jnp.asarray(centroids[[held] * 3]), extra, offspring, key)
+    np.testing.assert_array_equal(np.asarray(none), -100.0)
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,10 @@ def evolve(
         _D.rescore_every, help="Iterations between re-scorings of every elite on fresh envs, its "
                                "fitness then the mean of all its scores (0: never, as the thesis)."),
     rescore_envs: int = typer.Option(_D.rescore_envs, help="Fresh envs per elite at each re-scoring."),
+    confirm_envs: int = typer.Option(
+        _D.confirm_envs, help="Fresh envs an offspring that would take a cell is scored on "
+                              "again before it is added, judged on the mean of both scores "
+                              "(0: never, as the thesis)."),
     batch_size: int = typer.Option(_E.batch_size, help="Offspring per iteration (PG + GA)."),
     pg_offspring: int = typer.Option(
         _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
@@ -132,6 +136,7 @@ def evolve(
                 scenario=scenario, total_steps=steps, num_envs=num_envs,
                 random_init=random_init, seed=seed, checkpoint_every=checkpoint_every,
                 rescore_every=rescore_every, rescore_envs=rescore_envs,
+                confirm_envs=confirm_envs,
                 chunk_iterations=chunk_iterations, network=network,
                 emitter=EmitterConfig(
                     pg_offspring=pg_offspring, ga_offspring=batch_size - pg_offspring,
@@ -167,6 +172,7 @@ def evolve(
         f"{cfg.network.hidden_size}, "
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
            if cfg.rescore_every else "")
+        + (f"entrants confirmed on {cfg.confirm_envs} more envs, " if cfg.confirm_envs else "")
         + f"seeds: {', '.join(seed_refs) or 'none'}, on "
         f"{describe_mesh(mesh)}; writing to {out}"
     )

@@ -50,6 +50,11 @@ class EvolveConfig:
     # cell. 0 never re-scores (the thesis).
     rescore_every: int = 0
     rescore_envs: int = 32
+    # An offspring whose score would take a cell (an empty one, or above its elite's stored
+    # fitness) is scored again on `confirm_envs` fresh envs and judged on the env-weighted
+    # mean of both scores, so that one lucky few-battle score does not displace a stronger
+    # team: most offspring fail to enter and cost nothing more. 0 never confirms (the thesis).
+    confirm_envs: int = 0
     seed: int = 0
     checkpoint_every: int = 100  # iterations between saves of the full run state
     chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
@@ -86,6 +91,8 @@ class EvolveConfig:
                 f"rescore_every must be >= 0 (0: never) and rescore_envs positive, got "
                 f"{self.rescore_every} and {self.rescore_envs}"
             )
+        if self.confirm_envs < 0:
+            raise ValueError(f"confirm_envs must be >= 0 (0: never), got {self.confirm_envs}")
         if self.random_init < 0:
             raise ValueError(f"random_init cannot be negative, got {self.random_init}")
         if not 0 < e.tau <= 1:

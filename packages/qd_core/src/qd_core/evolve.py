@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
-from qdax.core.containers.mapelites_repertoire import MapElitesRepertoire
+from qdax.core.containers.mapelites_repertoire import MapElitesRepertoire, get_cells_indices
 from qdax.core.map_elites import MAPElites
 from qdax.utils.metrics import default_qd_metrics
 
@@ -52,6 +52,32 @@ class Evolution(NamedTuple):
     # fresh envs, its fitness the env-weighted mean of its scores; what run_iterations does
     # every cfg.rescore_every iterations (needs a repertoire made with rescore_every > 0).
     rescore: Callable
+    # (repertoire, fitnesses, descriptors, extra_scores, genotypes, key) -> (fitnesses,
+    # extra_scores): the offspring whose scores would take a cell scored again on
+    # cfg.confirm_envs fresh envs, their fitness the env-weighted mean of both scores; what
+    # each iteration does between scoring and adding when cfg.confirm_envs > 0.
+    confirm: Callable
+
+
+class ConfirmingMAPElites(MAPElites):
+    """QDax's MAP-Elites iteration (ask, score, tell) with one step between scoring and
+    telling: `confirm` re-judges the offspring that would enter the repertoire."""
+
+    def __init__(self, *, confirm: Callable, **kwargs):
+        super().__init__(**kwargs)
+        self._confirm = confirm
+
+    def update(self, repertoire, emitter_state, key):
+        key, k_ask = jax.random.split(key)
+        genotypes, extra_info = self.ask(repertoire, emitter_state, k_ask)
+        key, k_score = jax.random.split(key)
+        fitnesses, descriptors, extra_scores = self._scoring_function(genotypes, k_score)
+        # The key QDax's own update leaves unused: the plain search's keys stay as they are.
+        fitnesses, extra_scores = self._confirm(
+            repertoire, fitnesses, descriptors, extra_scores, genotypes, key)
+        return self.tell(genotypes=genotypes, fitnesses=fitnesses, descriptors=descriptors,
+                         repertoire=repertoire, emitter_state=emitter_state,
+                         extra_scores=extra_scores, extra_info=extra_info)
 
 
 def stack_genotypes(genotypes: Sequence[TeamParams]) -> TeamParams:
@@ -105,6 +131,8 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs))
     score_elites_again = each_genotype(
         lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))
+    score_entrants_again = each_genotype(
+        lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.confirm_envs))
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
@@ -129,6 +157,29 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
                  SCORED_ENVS: scored.reshape(repertoire.extra_scores[SCORED_ENVS].shape)}
         return repertoire.replace(fitnesses=fitnesses, extra_scores=extra), key
 
+    def confirm(repertoire: MapElitesRepertoire, fitnesses, descriptors, extra_scores,
+                genotypes: TeamParams, key):
+        """Score again the offspring whose first score beats their cell's stored fitness
+        (an empty cell's is -inf) and give them the env-weighted mean of both scores. The
+        cell stays the one the first score's descriptors chose. The batch is scored only if
+        one of it would enter (fixed shapes: then all of it), and the others keep their
+        first score."""
+        cells = get_cells_indices(descriptors, repertoire.centroids)
+        entering = fitnesses.reshape(-1) > repertoire.fitnesses.reshape(-1)[cells]
+        scored = extra_scores[SCORED_ENVS]
+        weight = scored / (scored + cfg.confirm_envs)
+
+        def judge_again(_):
+            fresh = score_entrants_again(genotypes, key).reshape(fitnesses.shape)
+            mean = weight.reshape(fitnesses.shape) * fitnesses + (
+                1 - weight.reshape(fitnesses.shape)) * fresh
+            return (jnp.where(entering.reshape(fitnesses.shape), mean, fitnesses),
+                    jnp.where(entering, scored + cfg.confirm_envs, scored))
+
+        fitnesses, scored = jax.lax.cond(jnp.any(entering), judge_again,
+                                         lambda _: (fitnesses, scored), None)
+        return fitnesses, {**extra_scores, SCORED_ENVS: scored}
+
     def init_repertoire(genotypes, fitnesses, descriptors, centroids, extra_scores):
         # QDax's MAPElites passes extra_scores positionally, where MapElitesRepertoire.init
         # takes it by keyword only.
@@ -147,12 +198,14 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         probe,
     )
     example = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), example)
-    map_elites = MAPElites(
+    parts = dict(
         scoring_function=scoring_function,
         emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh),
         metrics_function=partial(default_qd_metrics, qd_offset=QD_OFFSET),
         repertoire_init=init_repertoire,
     )
+    map_elites = (ConfirmingMAPElites(confirm=confirm, **parts) if cfg.confirm_envs
+                  else MAPElites(**parts))
     centroids = grid_centroids(GRID_SHAPE)
     # Everything a program returns is replicated: every process holds the whole state, so
     # any of them can write it, and the next chunk takes it as it comes.
@@ -185,7 +238,8 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
 
     return Evolution(team_env, nets, mesh, init, run_iterations,
                      jax.jit(scoring_function, out_shardings=everywhere),
-                     jax.jit(rescore, out_shardings=everywhere))
+                     jax.jit(rescore, out_shardings=everywhere),
+                     jax.jit(confirm, out_shardings=everywhere))
 
 
 _COMPILED_CHUNKS: dict = {}
