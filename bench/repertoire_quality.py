@@ -9,7 +9,8 @@ QD score. Compare approaches back to back on the same machine, at the same budge
 
 An approach is its seed policies (`--seed-policy`, repeatable; default builtin:2s3z), the
 offspring mix (`--batch-size`, `--pg-offspring`), the scoring envs per offspring
-(`--num-envs`), the re-scoring of elites (`--rescore-every`, `--rescore-envs`), the replay
+(`--num-envs`), the re-scoring of elites (`--rescore-every`, `--rescore-envs`), the second
+scoring of offspring that would take a cell (`--confirm-envs`), the replay
 size (`--buffer-episodes`), and optionally `--train-seeds STEPS`: a `qd seeds` run from
 builtin:2s3z inside the budget, its seeds added to the others. The thesis' MAP-Elites is
 the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
@@ -66,6 +67,8 @@ def main() -> None:
     ap.add_argument("--rescore-every", type=int, default=0,
                     help="iterations between re-scorings of every elite (0: never)")
     ap.add_argument("--rescore-envs", type=int, default=32)
+    ap.add_argument("--confirm-envs", type=int, default=0,
+                    help="envs an offspring that would take a cell is scored on again (0: never)")
     ap.add_argument("--buffer-episodes", type=int, default=EmitterConfig().buffer_episodes)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -88,7 +91,7 @@ def main() -> None:
     cfg = EvolveConfig(
         total_steps=10**12, num_envs=args.num_envs, random_init=args.random_init,
         seed=args.seed, chunk_iterations=5, rescore_every=args.rescore_every,
-        rescore_envs=args.rescore_envs, network=network, emitter=EmitterConfig(
+        rescore_envs=args.rescore_envs, confirm_envs=args.confirm_envs, network=network, emitter=EmitterConfig(
             pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring,
             buffer_episodes=args.buffer_episodes))
     ev = make_evolution(cfg)
@@ -103,7 +106,8 @@ def main() -> None:
     print(f"seeds {refs} ({len(seeds)} policies), {args.num_envs} scoring envs, batch "
           f"{args.batch_size} "
           f"({args.pg_offspring} PG), random init {args.random_init}, re-scoring every "
-          f"{args.rescore_every} it on {args.rescore_envs} envs, budget "
+          f"{args.rescore_every} it on {args.rescore_envs} envs, entrants confirmed on "
+          f"{args.confirm_envs} envs, budget "
           f"{args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs", flush=True)
     print("elapsed_s,iterations,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
     iteration, marks = 0, [args.budget_s * (i + 1) / args.checkpoints
