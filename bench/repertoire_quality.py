@@ -91,7 +91,8 @@ def main() -> None:
     cfg = EvolveConfig(
         total_steps=10**12, num_envs=args.num_envs, random_init=args.random_init,
         seed=args.seed, chunk_iterations=5, rescore_every=args.rescore_every,
-        rescore_envs=args.rescore_envs, confirm_envs=args.confirm_envs, network=network, emitter=EmitterConfig(
+        rescore_envs=args.rescore_envs, confirm_envs=args.confirm_envs, network=network,
+        emitter=EmitterConfig(
             pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring,
             buffer_episodes=args.buffer_episodes))
     ev = make_evolution(cfg)

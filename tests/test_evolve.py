@@ -203,14 +203,14 @@ def test_confirmation_judges_entrants_on_both_scores_and_keeps_a_stronger_elite(
     assert fresh[2] < 1.9  # a tiny random team: far weaker than the elite it challenges
     fitness = np.asarray(fitness)
     assert fitness[0] == pytest.approx((n * 10.0 + m * fresh[0]) / (n + m), abs=1e-5)
-    assert fitness[1] == -100.0  # not entering: not scored again
+    assert fitness[1] == -100.0  # not entering: it keeps its first score
     assert fitness[2] == pytest.approx((n * 2.01 + m * fresh[2]) / (n + m), abs=1e-5)
     np.testing.assert_array_equal(np.asarray(extra_after[SCORED_ENVS]), [n + m, n, n + m])
     added = repertoire.add(offspring, descriptors, jnp.asarray(fitness), extra_after)
     after = np.asarray(added.fitnesses).reshape(-1)
     assert after[held] == 2.0  # the lucky challenger did not displace it
     assert after[empty] == pytest.approx(fitness[0])
-    # With no entrant (all below a filled cell's elite), nothing is scored again.
+    # With no entrant (all below a filled cell's elite), every score stays the first.
     none, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0),
                                 jnp.asarray(centroids[[held] * 3]), extra, offspring, key)
     np.testing.assert_array_equal(np.asarray(none), -100.0)

@@ -80,6 +80,14 @@ class ConfirmingMAPElites(MAPElites):
                          extra_scores=extra_scores, extra_info=extra_info)
 
 
+def pool_scores(fitness, envs, fresh, fresh_envs: int):
+    """The env-weighted mean of a fitness averaged over `envs` envs and a fresh one over
+    `fresh_envs`, and the envs it now stands for: how re-scoring and confirmation both fold
+    a second score into the first."""
+    weight = envs / (envs + fresh_envs)
+    return weight * fitness + (1 - weight) * fresh, envs + fresh_envs
+
+
 def stack_genotypes(genotypes: Sequence[TeamParams]) -> TeamParams:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *genotypes)
 
@@ -149,10 +157,9 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
             repertoire.fitnesses.shape)
         scored = repertoire.extra_scores[SCORED_ENVS].reshape(repertoire.fitnesses.shape)
         filled = jnp.isfinite(repertoire.fitnesses)
-        weight = scored / (scored + cfg.rescore_envs)
-        fitnesses = jnp.where(
-            filled, weight * repertoire.fitnesses + (1 - weight) * fresh, -jnp.inf)
-        scored = jnp.where(filled, scored + cfg.rescore_envs, scored)
+        pooled, pooled_envs = pool_scores(repertoire.fitnesses, scored, fresh, cfg.rescore_envs)
+        fitnesses = jnp.where(filled, pooled, -jnp.inf)
+        scored = jnp.where(filled, pooled_envs, scored)
         extra = {**repertoire.extra_scores,
                  SCORED_ENVS: scored.reshape(repertoire.extra_scores[SCORED_ENVS].shape)}
         return repertoire.replace(fitnesses=fitnesses, extra_scores=extra), key
@@ -164,21 +171,18 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         cell stays the one the first score's descriptors chose. The batch is scored only if
         one of it would enter (fixed shapes: then all of it), and the others keep their
         first score."""
+        first, scored = fitnesses.reshape(-1), extra_scores[SCORED_ENVS]
         cells = get_cells_indices(descriptors, repertoire.centroids)
-        entering = fitnesses.reshape(-1) > repertoire.fitnesses.reshape(-1)[cells]
-        scored = extra_scores[SCORED_ENVS]
-        weight = scored / (scored + cfg.confirm_envs)
+        entering = first > repertoire.fitnesses.reshape(-1)[cells]
 
         def judge_again(_):
-            fresh = score_entrants_again(genotypes, key).reshape(fitnesses.shape)
-            mean = weight.reshape(fitnesses.shape) * fitnesses + (
-                1 - weight.reshape(fitnesses.shape)) * fresh
-            return (jnp.where(entering.reshape(fitnesses.shape), mean, fitnesses),
-                    jnp.where(entering, scored + cfg.confirm_envs, scored))
+            pooled, pooled_envs = pool_scores(first, scored, score_entrants_again(genotypes, key),
+                                              cfg.confirm_envs)
+            return jnp.where(entering, pooled, first), jnp.where(entering, pooled_envs, scored)
 
-        fitnesses, scored = jax.lax.cond(jnp.any(entering), judge_again,
-                                         lambda _: (fitnesses, scored), None)
-        return fitnesses, {**extra_scores, SCORED_ENVS: scored}
+        judged, scored = jax.lax.cond(jnp.any(entering), judge_again,
+                                      lambda _: (first, scored), None)
+        return judged.reshape(fitnesses.shape), {**extra_scores, SCORED_ENVS: scored}
 
     def init_repertoire(genotypes, fitnesses, descriptors, centroids, extra_scores):
         # QDax's MAPElites passes extra_scores positionally, where MapElitesRepertoire.init
