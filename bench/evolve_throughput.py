@@ -29,6 +29,7 @@ from safetensors import safe_open
 from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import QmixPGEmitter
 from qd_core.evolve import compile_chunks, initial_population, make_evolution
+from qd_core.grid import GRID_SHAPE
 from qd_core.repertoire import RUN_STATE_FILE
 from qmix_rl.config import NetworkConfig
 from qmix_rl.memory import release_free_memory
@@ -141,7 +142,7 @@ def main() -> None:
     # Where the time goes: the PG offspring alone, and scoring the whole batch alone.
     pg_state = emitter_state.emitter_states[0]
     example = jax.tree.map(lambda x: x[0], pg_state.buffer.data)
-    pg = QmixPGEmitter(cfg.emitter, ev.nets, cfg.loss, example, ev.mesh)
+    pg = QmixPGEmitter(cfg.emitter, ev.nets, cfg.loss, example, ev.mesh, GRID_SHAPE)
     t_pg = timed_in_one_call(pg.emit, (repertoire, pg_state), key)
     batch = jax.tree.map(lambda x: x[: cfg.emitter.batch_size], repertoire.genotypes)
     t_score = timed_in_one_call(ev.score, (batch,), key)

@@ -10,7 +10,8 @@ QD score. Compare approaches back to back on the same machine, at the same budge
 An approach is its seed policies (`--seed-policy`, repeatable; default builtin:2s3z), the
 offspring mix (`--batch-size`, `--pg-offspring`), the scoring envs per offspring
 (`--num-envs`), the re-scoring of elites (`--rescore-every`, `--rescore-envs`), the second
-scoring of offspring that would take a cell (`--confirm-envs`), the replay
+scoring of offspring that would take a cell (`--confirm-envs`), where PG parents come from
+(`--pg-parents`, `--frontier-fitness`), the replay
 size (`--buffer-episodes`), and optionally `--train-seeds STEPS`: a `qd seeds` run from
 builtin:2s3z inside the budget, its seeds added to the others. The thesis' MAP-Elites is
 the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
@@ -34,7 +35,7 @@ from playstyle_eval.config import ReevaluationConfig
 from playstyle_eval.reevaluate import reevaluate
 from playstyle_eval.summary import summarize_repertoire
 from playstyle_eval.tags import TagThresholds
-from qd_core.config import EmitterConfig, EvolveConfig
+from qd_core.config import PG_PARENTS, EmitterConfig, EvolveConfig
 from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.repertoire import Repertoire
 from qd_core.run import load_seed_policies
@@ -69,6 +70,8 @@ def main() -> None:
     ap.add_argument("--rescore-envs", type=int, default=32)
     ap.add_argument("--confirm-envs", type=int, default=0,
                     help="envs an offspring that would take a cell is scored on again (0: never)")
+    ap.add_argument("--pg-parents", choices=PG_PARENTS, default=EmitterConfig().pg_parents)
+    ap.add_argument("--frontier-fitness", type=float, default=EmitterConfig().frontier_fitness)
     ap.add_argument("--buffer-episodes", type=int, default=EmitterConfig().buffer_episodes)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -94,7 +97,8 @@ def main() -> None:
         rescore_envs=args.rescore_envs, confirm_envs=args.confirm_envs, network=network,
         emitter=EmitterConfig(
             pg_offspring=args.pg_offspring, ga_offspring=args.batch_size - args.pg_offspring,
-            buffer_episodes=args.buffer_episodes))
+            buffer_episodes=args.buffer_episodes, pg_parents=args.pg_parents,
+            frontier_fitness=args.frontier_fitness))
     ev = make_evolution(cfg)
     k_pop, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
     population = initial_population(ev.nets, cfg.random_init, seeds, k_pop)
@@ -106,7 +110,8 @@ def main() -> None:
     reeval = ReevaluationConfig(num_envs=args.reeval_envs)
     print(f"seeds {refs} ({len(seeds)} policies), {args.num_envs} scoring envs, batch "
           f"{args.batch_size} "
-          f"({args.pg_offspring} PG), random init {args.random_init}, re-scoring every "
+          f"({args.pg_offspring} PG, parents {args.pg_parents}), random init {args.random_init}, "
+          f"re-scoring every "
           f"{args.rescore_every} it on {args.rescore_envs} envs, entrants confirmed on "
           f"{args.confirm_envs} envs, budget "
           f"{args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs", flush=True)

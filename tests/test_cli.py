@@ -93,6 +93,7 @@ def test_help_shows_an_example():
         (["--rescore-every", "-1"], "rescore_every must be >= 0"),
         (["--rescore-every", "10", "--rescore-envs", "0"], "rescore_envs positive"),
         (["--confirm-envs", "-1"], "confirm_envs must be >= 0"),
+        (["--pg-parents", "best"], "pg_parents must be one of uniform, frontier"),
     ],
 )
 def test_bad_evolve_options_fail_cleanly_before_compiling(args, message, tmp_path):

@@ -30,7 +30,8 @@ CASES = {
         "buffer_episodes": EMIT.buffer_episodes, "learning_rate": EMIT.learning_rate,
         "packing": bool(EMIT.pack_shares), "matmul_dtype": EMIT.train_matmul_dtype,
         "seed": EVOLVE.seed, "checkpoint_every": EVOLVE.checkpoint_every,
-        "chunk_iterations": EVOLVE.chunk_iterations,
+        "chunk_iterations": EVOLVE.chunk_iterations, "pg_parents": EMIT.pg_parents,
+        "frontier_fitness": EMIT.frontier_fitness,
     },
     "seeds": {
         "init_policy": SEEDS.init_policy, "weight": SEEDS.weight,

@@ -20,7 +20,7 @@ from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import QmixPGEmitter, ga_variation
 from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution
 from qmix_rl.devices import make_mesh
-from qd_core.grid import cell_index
+from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
 from qd_core.scoring import score_team_fitness
@@ -35,7 +35,8 @@ CFG = EvolveConfig(
     rescore_every=3, rescore_envs=4,
     confirm_envs=4,  # every iteration's entrants scored again, resumed or not
     emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
-                          minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3),
+                          minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3,
+                          pg_parents="frontier", frontier_fitness=0.3),
 )
 # The same search through the CLI (the kill-and-resume test runs it in a subprocess).
 CLI_ARGS = [
@@ -44,6 +45,7 @@ CLI_ARGS = [
     "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
     "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
     "--rescore-every", "3", "--rescore-envs", "4", "--confirm-envs", "4",
+    "--pg-parents", "frontier", "--frontier-fitness", "0.3",
 ]
 
 
@@ -92,7 +94,7 @@ def test_pg_emitter_lowers_the_qmix_loss_against_its_parent(started, tiny_nets, 
     buffer = add(init_buffer(jax.tree.map(lambda x: x[0], segments), 16), segments)
     cfg = CFG.emitter
     emitter = QmixPGEmitter(cfg, tiny_nets, CFG.loss, jax.tree.map(lambda x: x[0], buffer.data),
-                            make_mesh(1))
+                            make_mesh(1), GRID_SHAPE)
     key = jax.random.PRNGKey(3)
     child = jax.jit(emitter.improve)(seed, buffer, key)
     # The first of the minibatches the emitter drew with this key.

@@ -41,6 +41,12 @@ def evolve(
     batch_size: int = typer.Option(_E.batch_size, help="Offspring per iteration (PG + GA)."),
     pg_offspring: int = typer.Option(
         _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
+    pg_parents: str = typer.Option(
+        _E.pg_parents, help="Elites the PG offspring are trained from: uniform (over the filled "
+                            "cells, as the thesis) or frontier (cells at the edge of the region "
+                            "whose elites score at least --frontier-fitness)."),
+    frontier_fitness: float = typer.Option(
+        _E.frontier_fitness, help="Fitness that marks a strong elite for --pg-parents frontier."),
     iso_sigma: float = typer.Option(_E.iso_sigma, help="Iso+LineDD isotropic noise."),
     line_sigma: float = typer.Option(_E.line_sigma, help="Iso+LineDD line noise."),
     seed_policy: List[str] = typer.Option(
@@ -143,6 +149,7 @@ def evolve(
                     gradient_steps=gradient_steps, minibatch_episodes=minibatch_episodes,
                     buffer_episodes=buffer_episodes, learning_rate=learning_rate,
                     iso_sigma=iso_sigma, line_sigma=line_sigma,
+                    pg_parents=pg_parents, frontier_fitness=frontier_fitness,
                     train_matmul_dtype=matmul_dtype,
                     **({} if packing else {"pack_shares": ()}),
                 ),
@@ -168,7 +175,10 @@ def evolve(
     console.print(
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
         f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
-        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG), hidden "
+        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG"
+        + (f" from the frontier of fitness {cfg.emitter.frontier_fitness:g}"
+           if cfg.emitter.pg_parents == "frontier" else "")
+        + "), hidden "
         f"{cfg.network.hidden_size}, "
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
            if cfg.rescore_every else "")

@@ -9,6 +9,8 @@ from typing import Any
 
 from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
 
+PG_PARENTS = ("uniform", "frontier")  # see EmitterConfig.pg_parents
+
 
 @dataclass(frozen=True)
 class EmitterConfig:
@@ -22,6 +24,12 @@ class EmitterConfig:
     buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
+    # Which elites PG offspring are trained from: "uniform" over the filled cells (the
+    # thesis) or "frontier", the cells at the edge of the region whose elites score at least
+    # `frontier_fitness` (qd_core.selection). Teams that win 80-85 % of 512 re-evaluation
+    # battles store about 2.2.
+    pg_parents: str = "uniform"
+    frontier_fitness: float = 2.2
     # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
     # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
     # compiles its own gradient step.
@@ -95,6 +103,9 @@ class EvolveConfig:
             raise ValueError(f"confirm_envs must be >= 0 (0: never), got {self.confirm_envs}")
         if self.random_init < 0:
             raise ValueError(f"random_init cannot be negative, got {self.random_init}")
+        if e.pg_parents not in PG_PARENTS:
+            raise ValueError(f"pg_parents must be one of {', '.join(PG_PARENTS)}, got "
+                             f"{e.pg_parents!r}")
         if not 0 < e.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {e.tau}")
         check_matmul_dtype(e.train_matmul_dtype)

@@ -1,7 +1,8 @@
 """Emitters on QDax's API: the QMIX policy-gradient emitter and the thesis' Iso+LineDD.
 
 The PG emitter keeps the shared replay buffer of scored episodes in its state. For each
-offspring it picks a parent from the repertoire, takes `gradient_steps` QMIX gradient steps
+offspring it picks a parent from the repertoire (uniformly, or from the frontier of the strong
+region: qd_core.selection), takes `gradient_steps` QMIX gradient steps
 on fresh minibatches with the parent itself as the (fixed) target network, and returns
 tau * trained + (1 - tau) * parent. Its keys come from MAP-Elites' key of the iteration,
 so every iteration draws new minibatches (the thesis' emitter reused one key forever). The
@@ -23,6 +24,7 @@ from qdax.core.emitters.mutation_operators import isoline_variation
 from qdax.core.emitters.standard_emitters import MixingEmitter
 
 from qd_core.config import EmitterConfig
+from qd_core.selection import FrontierSelector
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.devices import AXIS
 from qmix_rl.networks import TeamNetworks, TeamParams
@@ -59,8 +61,11 @@ class QmixPGEmitter(Emitter):
     """QMIX policy-gradient offspring from repertoire parents (see module docstring)."""
 
     def __init__(self, cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
-                 example_segment: Segment, mesh: Mesh):
+                 example_segment: Segment, mesh: Mesh, grid_shape: tuple[int, int]):
         self._cfg = cfg
+        # None: QDax's uniform selector, so the thesis' parents and keys stay as they were.
+        self._selector = (FrontierSelector(grid_shape, cfg.frontier_fitness)
+                          if cfg.pg_parents == "frontier" else None)
         self._mesh = mesh
         self._nets = nets
         self._loss = loss
@@ -97,7 +102,8 @@ class QmixPGEmitter(Emitter):
 
     def emit(self, repertoire, emitter_state: QmixEmitterState, key):
         k_select, k_train = jax.random.split(key)
-        parents = repertoire.select(k_select, self._cfg.pg_offspring).genotypes
+        parents = repertoire.select(k_select, self._cfg.pg_offspring,
+                                    selector=self._selector).genotypes
         keys = jax.random.split(k_train, self._cfg.pg_offspring)
         # One offspring after another (lax.map), not vmap. Under vmap the packing's
         # lax.switch becomes a select that runs every level's branch, and every matmul of
@@ -128,7 +134,8 @@ def ga_variation(cfg: EmitterConfig):
 
 
 def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
-                 example_segment: Segment, mesh: Mesh) -> Emitter:
+                 example_segment: Segment, mesh: Mesh,
+                 grid_shape: tuple[int, int]) -> Emitter:
     """PG and Iso+LineDD offspring side by side through QDax's MultiEmitter."""
     ga = MixingEmitter(
         mutation_fn=lambda x, k: x,  # unused: every GA offspring is a variation (eq 3.6)
@@ -136,7 +143,8 @@ def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
         variation_percentage=1.0,
         batch_size=cfg.ga_offspring,
     )
-    emitters = [QmixPGEmitter(cfg, nets, loss, example_segment, mesh)] if cfg.pg_offspring else []
+    emitters = ([QmixPGEmitter(cfg, nets, loss, example_segment, mesh, grid_shape)]
+                if cfg.pg_offspring else [])
     if cfg.ga_offspring:
         emitters.append(ga)
     return MultiEmitter(tuple(emitters))

@@ -204,7 +204,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     example = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), example)
     parts = dict(
         scoring_function=scoring_function,
-        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh),
+        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh, GRID_SHAPE),
         metrics_function=partial(default_qd_metrics, qd_offset=QD_OFFSET),
         repertoire_init=init_repertoire,
     )
