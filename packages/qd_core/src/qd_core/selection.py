@@ -1,11 +1,11 @@
 """Which elites the PG emitter trains its offspring from.
 
 The thesis draws every parent uniformly from the filled cells. Once the strong region of the
-grid has formed, most of those draws land inside it: a parent there begets an offspring in
-its own cell or a neighbour, and the neighbours are strong already. A strong team appears in
-a new cell when an offspring of a strong neighbour drifts into it, or when the weak elite of
-a cell next to strong ones is trained into a stronger one; both happen at the edge of the
-strong region. The frontier selector spends the PG draws there:
+grid has formed, most of those draws land inside it, where the neighbours are strong already,
+or in losing regions far from it. A strong team can enter a cell not yet strong only at the
+edge of that region: an offspring of a strong neighbour drifting over, or the weak elite of a
+cell next to strong ones trained into a stronger one. The frontier selector spends the PG
+draws there:
 
     a filled cell is on the frontier when its elite's fitness and that of one of its four
     neighbours lie on different sides of `threshold`, an empty neighbour counting as below.
@@ -14,7 +14,8 @@ So it keeps both sides of the edge (strong cells next to weak or empty ones, and
 next to strong ones) and leaves out the inside of the strong region and weak regions far
 from it. When no cell is on the frontier (all filled cells strong, or none), it draws
 uniformly from the filled cells, as the thesis does. Only the choice of parents changes:
-every offspring is scored and judged as before.
+every offspring is scored and judged as before. In the bundled presets it ties with uniform
+parents (docs/repertoire.md), so they keep those.
 """
 
 from __future__ import annotations
