@@ -2,9 +2,9 @@
 
 The thesis draws every parent uniformly from the filled cells. Once the strong region of the
 grid has formed, most of those draws land inside it, where the neighbours are strong already,
-or in losing regions far from it. A strong team can enter a cell not yet strong only at the
-edge of that region: an offspring of a strong neighbour drifting over, or the weak elite of a
-cell next to strong ones trained into a stronger one. The frontier selector spends the PG
+or in losing regions far from it. A cell that is not yet strong mostly gains a strong team at
+the edge of that region: an offspring of a strong neighbour drifting over, or the weak elite
+of a cell next to strong ones trained into a stronger one. The frontier selector spends the PG
 draws there:
 
     a filled cell is on the frontier when its elite's fitness and that of one of its four
