@@ -36,7 +36,9 @@ CFG = EvolveConfig(
     confirm_envs=4,  # every iteration's entrants scored again, resumed or not
     emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
                           minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3,
-                          pg_parents="frontier", frontier_fitness=0.3),
+                          # Tiny teams score about 0-0.2, so 0.1 puts filled cells on both
+                          # sides of the frontier: the parents really come from it.
+                          pg_parents="frontier", frontier_fitness=0.1),
 )
 # The same search through the CLI (the kill-and-resume test runs it in a subprocess).
 CLI_ARGS = [
@@ -45,7 +47,7 @@ CLI_ARGS = [
     "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
     "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
     "--rescore-every", "3", "--rescore-envs", "4", "--confirm-envs", "4",
-    "--pg-parents", "frontier", "--frontier-fitness", "0.3",
+    "--pg-parents", "frontier", "--frontier-fitness", "0.1",
 ]
 
 
