@@ -80,7 +80,7 @@ def test_the_bundled_seeds_load_as_a_directory_of_the_bundled_size():
     assert len(params) == 49 and network == builtin.network
     folder = builtin.path.parent / "2s3z_seeds"
     table = pd.read_csv(folder / "seeds.csv")
-    assert table["file"].tolist() == [f"seed_{i}.safetensors" for i in range(49)]
+    assert table["file"].tolist() == [f"seed_{i}.safetensors" for i in range(len(params))]
     for ref, run in table.groupby("init_policy"):  # each round ordered by target, as made
         assert run["target_movement_share"].is_monotonic_increasing
         assert resolve_policy_path(ref).is_file(), ref  # its starting team ships with it
