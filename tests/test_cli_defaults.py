@@ -31,7 +31,8 @@ CASES = {
         "packing": bool(EMIT.pack_shares), "matmul_dtype": EMIT.train_matmul_dtype,
         "seed": EVOLVE.seed, "checkpoint_every": EVOLVE.checkpoint_every,
         "chunk_iterations": EVOLVE.chunk_iterations, "pg_parents": EMIT.pg_parents,
-        "frontier_fitness": EMIT.frontier_fitness,
+        "frontier_fitness": EMIT.frontier_fitness, "pg_aim": EMIT.pg_aim,
+        "aim_weight": EMIT.aim_weight, "aim_spread_weight": EMIT.aim_spread_weight,
     },
     "seeds": {
         "init_policy": SEEDS.init_policy, "weight": SEEDS.weight,

@@ -17,15 +17,16 @@ from safetensors.numpy import load_file
 
 from conftest import TINY_NET
 from qd_core.config import EmitterConfig, EvolveConfig
-from qd_core.emitters import QmixPGEmitter, ga_variation
-from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution
+from qd_core.emitters import QmixPGEmitter, episodes_to_segments, ga_variation
+from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution, stack_genotypes
 from qmix_rl.devices import make_mesh
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
-from qd_core.scoring import score_team_fitness
+from qd_core.scoring import score_team, score_team_fitness
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
+from qmix_rl.rollout import behaviour_descriptors, greedy_rollout
 
 CFG = EvolveConfig(
     num_envs=2, random_init=3, network=TINY_NET, chunk_iterations=2, checkpoint_every=2,
@@ -37,8 +38,9 @@ CFG = EvolveConfig(
     emitter=EmitterConfig(pg_offspring=2, ga_offspring=2, gradient_steps=3,
                           minibatch_episodes=4, buffer_episodes=64, learning_rate=1e-3,
                           # Tiny teams score about 0-0.2, so 0.1 puts filled cells on both
-                          # sides of the frontier: the parents really come from it.
-                          pg_parents="frontier", frontier_fitness=0.1),
+                          # sides of the frontier: the parents really come from it, and the
+                          # offspring are aimed at cells below it.
+                          pg_parents="frontier", frontier_fitness=0.1, pg_aim="neighbours"),
 )
 # The same search through the CLI (the kill-and-resume test runs it in a subprocess).
 CLI_ARGS = [
@@ -47,7 +49,7 @@ CLI_ARGS = [
     "--batch-size", "4", "--pg-offspring", "2", "--gradient-steps", "3",
     "--minibatch-episodes", "4", "--buffer-episodes", "64", "--learning-rate", "1e-3",
     "--rescore-every", "3", "--rescore-envs", "4", "--confirm-envs", "4",
-    "--pg-parents", "frontier", "--frontier-fitness", "0.1",
+    "--pg-parents", "frontier", "--frontier-fitness", "0.1", "--pg-aim", "neighbours",
 ]
 
 
@@ -111,6 +113,43 @@ def test_pg_emitter_lowers_the_qmix_loss_against_its_parent(started, tiny_nets, 
     step = max(float(jnp.max(jnp.abs(a - b)))
                for a, b in zip(jax.tree.leaves(child), jax.tree.leaves(seed)))
     assert 0 < step <= 1.5 * cfg.tau * cfg.gradient_steps * cfg.learning_rate
+
+
+def test_aimed_pg_training_moves_a_tiny_teams_behaviour_toward_its_target(team_env, tiny_nets):
+    """One parent, the same replayed episodes (eight untrained teams' scored games, as the
+    emitter's buffer holds) and the same keys, trained toward return plus each of two
+    targets: the offspring aimed at movement share 0 nearly stops moving, the one aimed at 1
+    keeps moving, and the one aimed at spread 1 spreads wider than the one aimed at 0. At the
+    emitter's own size (10 steps, lr 5e-5, tau 0.1) the steps are too small to show in a
+    test's budget, so here they are 40 steps at lr 1e-3 with tau 1; the loss is the QMIX
+    loss every offspring uses."""
+    teams = stack_genotypes([tiny_nets.init(jax.random.PRNGKey(10 + i)) for i in range(8)])
+    _, episodes = jax.jit(jax.vmap(
+        lambda p: score_team(team_env, tiny_nets, p, jax.random.PRNGKey(1), 8)))(teams)
+    segments = episodes_to_segments(episodes, TINY_NET.hidden_size)
+    buffer = add(init_buffer(jax.tree.map(lambda x: x[0], segments), 64), segments)
+    cfg = EmitterConfig(pg_offspring=1, ga_offspring=0, gradient_steps=40, minibatch_episodes=8,
+                        buffer_episodes=64, learning_rate=1e-3, tau=1.0, pack_shares=(),
+                        pg_aim="neighbours")
+    emitter = QmixPGEmitter(cfg, tiny_nets, CFG.loss, jax.tree.map(lambda x: x[0], buffer.data),
+                            make_mesh(1), GRID_SHAPE)
+    improve = jax.jit(emitter.improve)
+    parent = tiny_nets.init(jax.random.PRNGKey(4))
+    behaviour = jax.jit(lambda p: behaviour_descriptors(
+        greedy_rollout(team_env, tiny_nets, p, jax.random.PRNGKey(9), 32).stats))
+
+    def aimed(movement, spread, weight, spread_weight):
+        child = improve(parent, buffer, jax.random.PRNGKey(3),
+                        (jnp.array([movement, spread]), jnp.float32(weight),
+                         jnp.float32(spread_weight)))
+        return np.asarray(behaviour(child))
+
+    before = np.asarray(behaviour(parent))
+    still, moving = aimed(0.0, 0.5, 1.0, 0.0), aimed(1.0, 0.5, 1.0, 0.0)
+    assert before[0] > 0.9, before  # the untrained parent only moves
+    assert still[0] < 0.3 and moving[0] > 0.9, (still, moving)
+    tight, wide = aimed(0.5, 0.0, 0.0, 1.0), aimed(0.5, 1.0, 0.0, 1.0)
+    assert wide[1] > tight[1] + 0.05, (tight, wide)
 
 
 def test_iso_line_offspring_differ_by_the_expected_scale():

@@ -13,8 +13,12 @@ from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
 from qmix_rl.config import QmixLossConfig, SeedsConfig
+from qmix_rl.rollout import (
+    SPREAD_SCALE, Record, behaviour_descriptors, greedy_rollout, mean_pairwise_distance,
+)
 from qmix_rl.shaping import (
     ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
+    stored_behaviour_bonus, stored_step_behaviour,
 )
 
 
@@ -60,6 +64,40 @@ def test_the_spread_term_measures_the_alive_allies_after_the_step(shaped_env):
     lone = after.replace(state=after.state.replace(unit_alive=alive.at[1:n].set(False)))
     assert not bool(step_ally_spread(lone, n)[1])  # one ally alive: no spread, no term
     assert float(behaviour_bonus(smax, stopped, 0.0, 1.0, n, 0.2, 0.3, lone)) == 0.0
+
+
+def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
+    """The PG emitter's bonus is computed from replayed episodes (actions and float16 world
+    states), not from env states: on a recorded rollout it gives the descriptor's movement
+    share, and after each step the spread of the allies the env had alive."""
+    n, units = team_env.num_agents, team_env.num_agents + team_env.spec.num_enemies
+    params = tiny_nets.init(jax.random.PRNGKey(2))
+    result = greedy_rollout(team_env, tiny_nets, params, jax.random.PRNGKey(3), 8,
+                            Record(transitions=True, units=True))
+    tr, trace = result.transitions, result.units
+    batch_major = lambda x: jnp.swapaxes(x, 0, 1)  # the replay layout (E, T, ...)
+    actions, states = batch_major(tr.actions), batch_major(tr.state).astype(jnp.float16)
+    share, defined, spread, has_pair = map(np.asarray, stored_step_behaviour(actions, states, n,
+                                                                             units))
+    valid = np.asarray(batch_major(tr.valid))
+    acts = np.asarray(actions)
+    moves = ((acts < 4) & valid[..., None]).sum()
+    acted = moves + ((acts >= FIRST_ATTACK_ACTION) & valid[..., None]).sum()
+    np.testing.assert_allclose(moves / acted, float(behaviour_descriptors(result.stats)[0]),
+                               rtol=1e-6)
+    env_spread, env_pair = jax.vmap(jax.vmap(mean_pairwise_distance))(
+        trace.positions[:, :, :n], trace.alive[:, :, :n])
+    after = lambda x: np.asarray(batch_major(x))[:, 1:]  # the state stored before step t + 1
+    np.testing.assert_array_equal(has_pair[:, :-1], after(env_pair))
+    np.testing.assert_allclose(spread[:, :-1], after(env_spread) / SPREAD_SCALE, atol=3e-3)
+    assert spread.std() > 0.05  # positions really change over the episodes
+    bonus = np.asarray(stored_behaviour_bonus(actions, states, batch_major(tr.valid), 0.2, 0.5,
+                                              0.6, 0.3, n, units))
+    expected = (-0.5 * np.where(defined, np.abs(share - 0.2), 0)
+                - 0.3 * np.where(has_pair, np.abs(spread - 0.6), 0))
+    np.testing.assert_allclose(bonus[valid], expected[valid], rtol=1e-5)
+    assert not defined[valid].all()  # some steps nobody moved or attacked: no movement term
+    assert (bonus[~valid] == 0).all() and (~valid).any()  # padding after an episode: nothing
 
 
 def test_targets_survive_the_batched_auto_reset(shaped_env):

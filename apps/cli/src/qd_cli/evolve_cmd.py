@@ -46,7 +46,17 @@ def evolve(
                             "cells, as the thesis) or frontier (cells at the edge of the region "
                             "whose elites score at least --frontier-fitness)."),
     frontier_fitness: float = typer.Option(
-        _E.frontier_fitness, help="Fitness that marks a strong elite for --pg-parents frontier."),
+        _E.frontier_fitness, help="Fitness that marks a strong elite for --pg-parents frontier "
+                                  "and --pg-aim neighbours."),
+    pg_aim: str = typer.Option(
+        _E.pg_aim, help="What PG offspring are trained toward: return (as the thesis) or "
+                        "neighbours (return plus the behaviour of a neighbouring cell whose "
+                        "elite scores below --frontier-fitness and below the parent)."),
+    aim_weight: float = typer.Option(
+        _E.aim_weight, help="Per-step weight of the movement-share term for --pg-aim neighbours."),
+    aim_spread_weight: float = typer.Option(
+        _E.aim_spread_weight, help="Per-step weight of the ally-spread term for --pg-aim "
+                                   "neighbours."),
     iso_sigma: float = typer.Option(_E.iso_sigma, help="Iso+LineDD isotropic noise."),
     line_sigma: float = typer.Option(_E.line_sigma, help="Iso+LineDD line noise."),
     seed_policy: List[str] = typer.Option(
@@ -150,6 +160,7 @@ def evolve(
                     buffer_episodes=buffer_episodes, learning_rate=learning_rate,
                     iso_sigma=iso_sigma, line_sigma=line_sigma,
                     pg_parents=pg_parents, frontier_fitness=frontier_fitness,
+                    pg_aim=pg_aim, aim_weight=aim_weight, aim_spread_weight=aim_spread_weight,
                     train_matmul_dtype=matmul_dtype,
                     **({} if packing else {"pack_shares": ()}),
                 ),
@@ -178,6 +189,7 @@ def evolve(
         f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG"
         + (f" from the frontier of fitness {cfg.emitter.frontier_fitness:g}"
            if cfg.emitter.pg_parents == "frontier" else "")
+        + (" aimed at weaker neighbouring cells" if cfg.emitter.pg_aim == "neighbours" else "")
         + "), hidden "
         f"{cfg.network.hidden_size}, "
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "

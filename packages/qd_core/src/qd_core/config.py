@@ -10,6 +10,7 @@ from typing import Any
 from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
 
 PG_PARENTS = ("uniform", "frontier")  # see EmitterConfig.pg_parents
+PG_AIMS = ("return", "neighbours")  # see EmitterConfig.pg_aim
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,14 @@ class EmitterConfig:
     # battles store about 2.2.
     pg_parents: str = "uniform"
     frontier_fitness: float = 2.2
+    # What PG offspring are trained toward: "return" (the thesis) or "neighbours", return
+    # plus the behaviour of a neighbouring cell of their parent's whose elite scores below
+    # `frontier_fitness` and below the parent (qd_core.aiming), through qmix_rl.shaping's
+    # bonus on the replayed rewards with these weights (per step; the movement and the
+    # spread term).
+    pg_aim: str = "return"
+    aim_weight: float = 0.1
+    aim_spread_weight: float = 0.4
     # Shares of an unpacked minibatch's steps at which gradient steps may pack its episodes
     # (qmix_rl.packing); () never packs. More levels fit lengths more tightly but each one
     # compiles its own gradient step.
@@ -106,6 +115,11 @@ class EvolveConfig:
         if e.pg_parents not in PG_PARENTS:
             raise ValueError(f"pg_parents must be one of {', '.join(PG_PARENTS)}, got "
                              f"{e.pg_parents!r}")
+        if e.pg_aim not in PG_AIMS:
+            raise ValueError(f"pg_aim must be one of {', '.join(PG_AIMS)}, got {e.pg_aim!r}")
+        if e.aim_weight < 0 or e.aim_spread_weight < 0:
+            raise ValueError(f"aim_weight and aim_spread_weight must be >= 0, got "
+                             f"{e.aim_weight} and {e.aim_spread_weight}")
         if not 0 < e.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {e.tau}")
         check_matmul_dtype(e.train_matmul_dtype)

@@ -4,9 +4,10 @@ The PG emitter keeps the shared replay buffer of scored episodes in its state. F
 offspring it picks a parent from the repertoire (uniformly, or from the frontier of the strong
 region: qd_core.selection), takes `gradient_steps` QMIX gradient steps
 on fresh minibatches with the parent itself as the (fixed) target network, and returns
-tau * trained + (1 - tau) * parent. Its keys come from MAP-Elites' key of the iteration,
-so every iteration draws new minibatches (the thesis' emitter reused one key forever). The
-offspring are split over the devices of the mesh, each device with a copy of the buffer.
+tau * trained + (1 - tau) * parent. With `pg_aim = "neighbours"` the replayed rewards also
+carry a bonus for acting like a weaker neighbouring cell of the parent's (qd_core.aiming).
+Its keys come from MAP-Elites' key of the iteration, so every iteration draws new
+minibatches (the thesis' emitter reused one key forever). The offspring are split over the devices of the mesh, each device with a copy of the buffer.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from qdax.core.emitters.multi_emitter import MultiEmitter
 from qdax.core.emitters.mutation_operators import isoline_variation
 from qdax.core.emitters.standard_emitters import MixingEmitter
 
+from qd_core.aiming import aim_targets
 from qd_core.config import EmitterConfig
 from qd_core.selection import FrontierSelector
 from qmix_rl.config import QmixLossConfig
@@ -31,6 +33,7 @@ from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
 from qmix_rl.rollout import Transitions
+from qmix_rl.shaping import stored_behaviour_bonus
 from qmix_rl.train import episode_gradient_updates
 
 
@@ -66,6 +69,7 @@ class QmixPGEmitter(Emitter):
         # None: QDax's uniform selector, so the thesis' parents and keys stay as they were.
         self._selector = (FrontierSelector(grid_shape, cfg.frontier_fitness)
                           if cfg.pg_parents == "frontier" else None)
+        self._grid_shape = tuple(grid_shape)
         self._mesh = mesh
         self._nets = nets
         self._loss = loss
@@ -90,10 +94,20 @@ class QmixPGEmitter(Emitter):
         return self.state_update(state, repertoire, genotypes, fitnesses, descriptors,
                                  extra_scores)
 
-    def improve(self, parent: TeamParams, buffer: ReplayBuffer, key) -> TeamParams:
-        """One PG offspring of `parent`; the parent is the fixed target network."""
+    def improve(self, parent: TeamParams, buffer: ReplayBuffer, key,
+                aim: Optional[tuple] = None) -> TeamParams:
+        """One PG offspring of `parent`; the parent is the fixed target network. `aim`:
+        (target descriptors (2,), movement weight, spread weight) of the shaping bonus
+        added to the replayed rewards, or None for return only."""
         cfg = self._cfg
         minibatches = sample(buffer, key, (cfg.gradient_steps, cfg.minibatch_episodes))
+        if aim is not None:
+            target, weight, spread_weight = aim
+            spec = self._nets.spec
+            bonus = stored_behaviour_bonus(
+                minibatches.actions, minibatches.state, minibatches.valid, target[0], weight,
+                target[1], spread_weight, spec.num_agents, spec.num_agents + spec.num_enemies)
+            minibatches = minibatches._replace(reward=minibatches.reward + bonus)
         trained, _, _, _ = episode_gradient_updates(
             parent, parent, self._tx.init(parent), minibatches, self._nets, self._loss, self._tx,
             self._levels,
@@ -101,25 +115,38 @@ class QmixPGEmitter(Emitter):
         return optax.incremental_update(trained, parent, cfg.tau)
 
     def emit(self, repertoire, emitter_state: QmixEmitterState, key):
+        cfg = self._cfg
         k_select, k_train = jax.random.split(key)
-        parents = repertoire.select(k_select, self._cfg.pg_offspring,
-                                    selector=self._selector).genotypes
-        keys = jax.random.split(k_train, self._cfg.pg_offspring)
+        selected = repertoire.select(k_select, cfg.pg_offspring, selector=self._selector)
+        parents = selected.genotypes
+        keys = jax.random.split(k_train, cfg.pg_offspring)
+        if cfg.pg_aim == "neighbours":
+            # Its own key, so that parents and minibatches are those of an unaimed run.
+            targets, aimed = aim_targets(
+                jax.random.fold_in(k_select, 1), selected.descriptors,
+                selected.fitnesses.reshape(-1), repertoire.fitnesses.reshape(-1),
+                self._grid_shape, cfg.frontier_fitness)
+            aims = (targets, jnp.where(aimed, cfg.aim_weight, 0.0),
+                    jnp.where(aimed, cfg.aim_spread_weight, 0.0))
+        else:
+            aims = None
         # One offspring after another (lax.map), not vmap. Under vmap the packing's
         # lax.switch becomes a select that runs every level's branch, and every matmul of
         # the GRU backward pass becomes a batched one, which XLA's CPU backend runs ~25 %
         # slower (measured before packing: 24.6 s vs 18.9 s for 3 offspring x 10 steps at
         # hidden 256).
-        def train_local(parents, keys, buffer):
-            return jax.lax.map(lambda pk: self.improve(pk[0], buffer, pk[1]), (parents, keys))
+        def train_local(parents, keys, aims, buffer):
+            return jax.lax.map(lambda x: self.improve(x[0], buffer, x[1], x[2]),
+                               (parents, keys, aims))
 
         # Each device trains its share of the offspring against its own copy of the buffer,
         # on the keys it would have had on one device: the same offspring on any mesh.
         offspring = jax.shard_map(
             train_local, mesh=self._mesh,
-            in_specs=(PartitionSpec(AXIS), PartitionSpec(AXIS), PartitionSpec()),
+            in_specs=(PartitionSpec(AXIS), PartitionSpec(AXIS), PartitionSpec(AXIS),
+                      PartitionSpec()),
             out_specs=PartitionSpec(AXIS), check_vma=False,
-        )(parents, keys, emitter_state.buffer)
+        )(parents, keys, aims, emitter_state.buffer)
         return offspring, {}
 
     def state_update(self, emitter_state, repertoire=None, genotypes=None, fitnesses=None,

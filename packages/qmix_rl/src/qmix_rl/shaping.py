@@ -83,6 +83,45 @@ def behaviour_bonus(smax_state, actions, target, weight, num_allies: int,
     return bonus - spread_weight * jnp.where(has_pair, jnp.abs(spread - spread_target), 0.0)
 
 
+def stored_step_behaviour(actions: jax.Array, world_state: jax.Array, num_allies: int,
+                          num_units: int):
+    """The per-step terms of `behaviour_bonus`, recovered from stored episodes: actions
+    (..., T, allies) and world states (..., T, S) before each step, in SMAX's layout (per
+    unit: health share, x, y, cooldown, type one-hot; all zero for a dead unit; then teams
+    and types). Returns (movement share, defined, spread / SPREAD_SCALE after the step,
+    has a pair), each (..., T).
+
+    A dead ally can only stop, which counts as neither a move nor an attack, so the actions
+    alone give the alive allies' share. The state after step t is the one stored before step
+    t + 1 (an ended episode keeps its terminal state in the following slots); the last slot
+    has none stored and uses its own."""
+    moves = jnp.sum(actions < NUM_MOVE_ACTIONS, axis=-1)
+    acted = moves + jnp.sum(actions >= FIRST_ATTACK_ACTION, axis=-1)
+    share = moves / jnp.maximum(acted, 1)
+    after = jnp.concatenate([world_state[..., 1:, :], world_state[..., -1:, :]], axis=-2)
+    per_unit = (after.shape[-1] - 2 * num_units) // num_units
+    units = after[..., :num_units * per_unit].astype(jnp.float32)
+    units = units.reshape(*units.shape[:-1], num_units, per_unit)[..., :num_allies, :]
+    alive = units[..., 0] > 0
+    flat_pos = units[..., 1:3].reshape(-1, num_allies, 2)
+    spread, has_pair = jax.vmap(mean_pairwise_distance)(flat_pos, alive.reshape(-1, num_allies))
+    lead = alive.shape[:-1]
+    return (share, acted > 0, spread.reshape(lead) / SPREAD_SCALE, has_pair.reshape(lead))
+
+
+def stored_behaviour_bonus(actions, world_state, valid, target, weight, spread_target,
+                           spread_weight, num_allies: int, num_units: int) -> jax.Array:
+    """`behaviour_bonus` of every stored step (..., T), 0 on padding; targets and weights
+    broadcast against the leading axes (...)."""
+    share, defined, spread, has_pair = stored_step_behaviour(actions, world_state, num_allies,
+                                                             num_units)
+    expand = lambda x: jnp.asarray(x)[..., None]
+    bonus = (-expand(weight) * jnp.where(defined, jnp.abs(share - expand(target)), 0.0)
+             - expand(spread_weight) * jnp.where(has_pair, jnp.abs(spread - expand(spread_target)),
+                                                 0.0))
+    return jnp.where(valid, bonus, 0.0)
+
+
 class ShapedTeamEnv(TeamEnv):
     """TeamEnv whose reward carries the behaviour bonus. The target and weight live in the
     env state (a `ShapedState`), so one compiled program serves every target; set them after
