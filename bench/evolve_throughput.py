@@ -12,6 +12,7 @@ episodes of another run's `run_state.safetensors` (any network size) for a reali
 
     uv run python bench/evolve_throughput.py [--hidden-size 64] [--iterations 5]
         [--replay-from runs/demo/evolve] [--no-packing] [--matmul-dtype bfloat16]
+        [--pg-aim neighbours]
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--replay-from", type=Path, default=None)
     ap.add_argument("--no-packing", action="store_true")
+    ap.add_argument("--pg-aim", default="return", choices=("return", "neighbours"))
     ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
     a = ap.parse_args()
     cfg = EvolveConfig(
@@ -107,7 +109,7 @@ def main() -> None:
                               minibatch_episodes=a.minibatch_episodes,
                               buffer_episodes=a.buffer_episodes,
                               pack_shares=() if a.no_packing else EmitterConfig.pack_shares,
-                              train_matmul_dtype=a.matmul_dtype),
+                              train_matmul_dtype=a.matmul_dtype, pg_aim=a.pg_aim),
     )
     ev = make_evolution(cfg)
     population = initial_population(ev.nets, cfg.random_init, [], jax.random.PRNGKey(1))
@@ -152,7 +154,7 @@ def main() -> None:
     print(f"config: hidden {a.hidden_size}, {a.num_envs} envs, batch {cfg.emitter.batch_size} "
           f"({a.pg_offspring} PG x {a.gradient_steps} steps x {a.minibatch_episodes} episodes), "
           f"buffer {a.buffer_episodes} episodes, {a.matmul_dtype} matmuls, packing "
-          f"{'off' if a.no_packing else 'on'}; devices {jax.devices()}")
+          f"{'off' if a.no_packing else 'on'}, PG aim {a.pg_aim}; devices {jax.devices()}")
     print(f"compile the chunk: {t_compile:.1f} s; init (compile + score initial population): "
           f"{t_init:.1f} s; first iteration {t_first:.1f} s")
     lengths = np.asarray(buffer.data.valid[: int(buffer.size)].sum(axis=1))

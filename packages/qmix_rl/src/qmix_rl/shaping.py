@@ -12,6 +12,9 @@ The spread term is off unless a seed has a spread target. It is measured after t
 that the step's moves are what it rewards. Short runs of it (2e5 steps, weights 0.05 to 0.25)
 lowered the win rate without moving the spread; what longer runs do is in docs/repertoire.md.
 
+The QD emitter's aimed offspring (qd_core.aiming) get the same bonus on replayed episodes,
+from their stored actions and world states (`stored_behaviour_bonus`).
+
 Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
 judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
 once, vmapped over targets, in one compiled program; each has its own envs, replay buffer and
