@@ -7,7 +7,8 @@ on fresh minibatches with the parent itself as the (fixed) target network, and r
 tau * trained + (1 - tau) * parent. With `pg_aim = "neighbours"` the replayed rewards also
 carry a bonus for acting like a weaker neighbouring cell of the parent's (qd_core.aiming).
 Its keys come from MAP-Elites' key of the iteration, so every iteration draws new
-minibatches (the thesis' emitter reused one key forever). The offspring are split over the devices of the mesh, each device with a copy of the buffer.
+minibatches (the thesis' emitter reused one key forever). The offspring are split over the
+devices of the mesh, each device with a copy of the buffer.
 """
 
 from __future__ import annotations
