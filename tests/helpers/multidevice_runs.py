@@ -19,11 +19,13 @@ from typer.testing import CliRunner
 from qd_cli.main import app
 
 # Batch 8 (4 PG + 4 Iso+LineDD) splits over 4 devices; the 3 random genotypes of the initial
-# population do not, and are padded.
+# population do not, and are padded. The PG offspring are aimed (their targets split over the
+# devices with them): most cells are empty and count as weaker, so most of them have a target.
 EVOLVE = ["evolve", "--num-envs", "2", "--batch-size", "8", "--pg-offspring", "4",
           "--random-init", "3", "--hidden-size", "8", "--mixer-embed-dim", "8",
           "--mixer-hypernet-hidden", "8", "--gradient-steps", "1", "--minibatch-episodes", "4",
-          "--buffer-episodes", "64", "--checkpoint-every", "2", "--chunk-iterations", "1"]
+          "--buffer-episodes", "64", "--checkpoint-every", "2", "--chunk-iterations", "1",
+          "--pg-aim", "neighbours", "--frontier-fitness", "0.1"]
 ITERATION = 8 * 2 * 100  # env steps
 PRETRAIN = ["pretrain", "--total-steps", "2048", "--num-envs", "8", "--batch-size", "8",
             "--hidden-size", "8", "--gradient-steps", "2", "--buffer-size", "64",
