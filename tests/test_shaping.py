@@ -11,10 +11,10 @@ import pytest
 
 from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION
 from qmix_rl.config import QmixLossConfig, SeedsConfig
 from qmix_rl.rollout import (
-    SPREAD_SCALE, Record, behaviour_descriptors, greedy_rollout, mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, STOP_ACTION, Record,
+    behaviour_descriptors, greedy_rollout, mean_pairwise_distance,
 )
 from qmix_rl.shaping import (
     ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
@@ -68,8 +68,9 @@ def test_the_spread_term_measures_the_alive_allies_after_the_step(shaped_env):
 
 def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
     """The PG emitter's bonus is computed from replayed episodes (actions and float16 world
-    states), not from env states: on a recorded rollout it gives the descriptor's movement
-    share, and after each step the spread of the allies the env had alive."""
+    states), not from env states: on a recorded rollout it gives, step by step, the movement
+    share of the allies the env had alive (so the descriptor's, pooled) and after each step
+    their spread."""
     n, units = team_env.num_agents, team_env.num_agents + team_env.spec.num_enemies
     params = tiny_nets.init(jax.random.PRNGKey(2))
     result = greedy_rollout(team_env, tiny_nets, params, jax.random.PRNGKey(3), 8,
@@ -80,11 +81,15 @@ def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
     share, defined, spread, has_pair = map(np.asarray, stored_step_behaviour(actions, states, n,
                                                                              units))
     valid = np.asarray(batch_major(tr.valid))
-    acts = np.asarray(actions)
-    moves = ((acts < 4) & valid[..., None]).sum()
-    acted = moves + ((acts >= FIRST_ATTACK_ACTION) & valid[..., None]).sum()
-    np.testing.assert_allclose(moves / acted, float(behaviour_descriptors(result.stats)[0]),
-                               rtol=1e-6)
+    # The env's own count, over the allies it had alive (the stored terms see actions only).
+    acts, alive = np.asarray(actions), np.asarray(batch_major(trace.alive[:, :, :n]))
+    moves = (alive & (acts < NUM_MOVE_ACTIONS)).sum(-1)
+    acted = moves + (alive & (acts >= FIRST_ATTACK_ACTION)).sum(-1)
+    np.testing.assert_array_equal(defined[valid], (acted > 0)[valid])
+    np.testing.assert_allclose(share[valid], (moves / np.maximum(acted, 1))[valid], rtol=1e-6)
+    np.testing.assert_allclose(moves[valid].sum() / acted[valid].sum(),
+                               float(behaviour_descriptors(result.stats)[0]), rtol=1e-6)
+    assert (~alive[valid]).any()  # allies died: their forced stops are left out
     env_spread, env_pair = jax.vmap(jax.vmap(mean_pairwise_distance))(
         trace.positions[:, :, :n], trace.alive[:, :, :n])
     after = lambda x: np.asarray(batch_major(x))[:, 1:]  # the state stored before step t + 1

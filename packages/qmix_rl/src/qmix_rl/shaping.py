@@ -78,11 +78,22 @@ def behaviour_bonus(smax_state, actions, target, weight, num_allies: int,
                     spread_target=0.0, spread_weight=0.0, next_smax_state=None) -> jax.Array:
     """The shaping bonus of one step: `smax_state` before it, `next_smax_state` after it
     (needed only with a spread weight)."""
-    share, defined = step_movement_share(smax_state, actions, num_allies)
+    share_terms = step_movement_share(smax_state, actions, num_allies)
+    spread_terms = (None if next_smax_state is None
+                    else step_ally_spread(next_smax_state, num_allies))
+    return bonus_from_terms(share_terms, target, weight, spread_terms, spread_target,
+                            spread_weight)
+
+
+def bonus_from_terms(share_terms, target, weight, spread_terms=None, spread_target=0.0,
+                     spread_weight=0.0) -> jax.Array:
+    """The bonus formula (module docstring) from a step's (movement share, defined) and
+    (spread, has a pair) terms; no spread term without `spread_terms`."""
+    share, defined = share_terms
     bonus = -weight * jnp.where(defined, jnp.abs(share - target), 0.0)
-    if next_smax_state is None:
+    if spread_terms is None:
         return bonus
-    spread, has_pair = step_ally_spread(next_smax_state, num_allies)
+    spread, has_pair = spread_terms
     return bonus - spread_weight * jnp.where(has_pair, jnp.abs(spread - spread_target), 0.0)
 
 
@@ -118,10 +129,10 @@ def stored_behaviour_bonus(actions, world_state, valid, target, weight, spread_t
     broadcast against the leading axes (...)."""
     share, defined, spread, has_pair = stored_step_behaviour(actions, world_state, num_allies,
                                                              num_units)
-    expand = lambda x: jnp.asarray(x)[..., None]
-    bonus = (-expand(weight) * jnp.where(defined, jnp.abs(share - expand(target)), 0.0)
-             - expand(spread_weight) * jnp.where(has_pair, jnp.abs(spread - expand(spread_target)),
-                                                 0.0))
+    per_step = lambda x: jnp.asarray(x)[..., None]  # one value per episode, over its steps
+    bonus = bonus_from_terms((share, defined), per_step(target), per_step(weight),
+                             (spread, has_pair), per_step(spread_target),
+                             per_step(spread_weight))
     return jnp.where(valid, bonus, 0.0)
 
 
