@@ -57,24 +57,30 @@ def reset_peak() -> None:
         pass
 
 
-def replay_from(run_dir: Path, emitter_state, chunk: int = 250):
-    """The emitter state with its buffer holding another run's stored episodes, read a slice
-    at a time so that loading does not raise the peak memory this bench reports."""
+def fill_buffer(run_dir: Path, buffer, chunk: int = 250):
+    """`buffer`, emptied and refilled with the episodes stored in another run's
+    `run_state.safetensors` (any network size: the GRU's stored hidden states are zeroed), read
+    a slice at a time so that loading does not raise the peak memory a bench reports. The
+    buffer is donated: it is overwritten in place rather than a second one allocated."""
     prefix = "['emitter_state'].emitter_states[0].buffer."
-    pg = emitter_state.emitter_states[0]
-    # Overwrite the run's own (donated) buffer in place rather than allocate a second one.
-    buffer = pg.buffer._replace(position=jnp.int32(0), size=jnp.int32(0))
+    buffer = buffer._replace(position=jnp.int32(0), size=jnp.int32(0))
     add_in_place = jax.jit(add, donate_argnums=0)
     with safe_open(str(run_dir / RUN_STATE_FILE), framework="numpy") as f:
-        n = min(pg.buffer.capacity, int(f.get_tensor(prefix + "size")))
+        n = min(buffer.capacity, int(f.get_tensor(prefix + "size")))
         for start in range(0, n, chunk):
             part = slice(start, min(start + chunk, n))
             fields = {name: jnp.asarray(f.get_slice(prefix + "data." + name)[part])
                       for name in Segment._fields if name != "hidden"}
-            hidden = jnp.zeros((part.stop - part.start, *pg.buffer.data.hidden.shape[1:]))
+            hidden = jnp.zeros((part.stop - part.start, *buffer.data.hidden.shape[1:]))
             buffer = add_in_place(buffer, Segment(**fields, hidden=hidden))
-    return emitter_state.replace(
-        emitter_states=(pg.replace(buffer=buffer), *emitter_state.emitter_states[1:]))
+    return buffer
+
+
+def replay_from(run_dir: Path, emitter_state):
+    """The emitter state with its buffer holding another run's stored episodes."""
+    pg = emitter_state.emitter_states[0]
+    return emitter_state.replace(emitter_states=(pg.replace(buffer=fill_buffer(run_dir, pg.buffer)),
+                                                 *emitter_state.emitter_states[1:]))
 
 
 def level_usage(buffer, levels, batch: int, draws: int = 100) -> list[float]:
