@@ -13,7 +13,6 @@ moved, how often the offspring lands in another cell, and what it does to the wi
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,10 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from evolve_throughput import fill_buffer
-from qd_core.config import EvolveConfig
 from qd_core.emitters import QmixPGEmitter, episodes_to_segments
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import REPERTOIRE_FILE, load_repertoire
+from qd_core.run import read_run_config
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
 from qmix_rl.devices import make_mesh
 from qmix_rl.env import TeamEnv
@@ -54,7 +53,7 @@ def main() -> None:
     rates = a.learning_rate or DEFAULT_RATES
 
     rep = load_repertoire(a.run / REPERTOIRE_FILE)
-    cfg = EvolveConfig.from_dict(json.loads((a.run / "config.json").read_text())["evolve"])
+    cfg, _ = read_run_config(a.run)
     team_env = TeamEnv(rep.spec.scenario)
     nets = TeamNetworks(team_env.spec, rep.network)
     cells = [int(c) for c in rep.cells()[: a.parents]]
