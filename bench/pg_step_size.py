@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evolve_throughput import fill_buffer
-from qd_core.emitters import QmixPGEmitter, episodes_to_segments
+from qd_core.emitters import QmixPGEmitter, episode_segment_example
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import REPERTOIRE_FILE, load_repertoire
 from qd_core.run import read_run_config
@@ -30,7 +30,7 @@ from qmix_rl.devices import make_mesh
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import half_precision, init_buffer
-from qmix_rl.rollout import Record, greedy_rollout
+from qmix_rl.rollout import greedy_rollout
 
 DEFAULT_RATES = (5e-5, 5e-4, 3e-3, 1e-2)
 
@@ -58,13 +58,8 @@ def main() -> None:
     nets = TeamNetworks(team_env.spec, rep.network)
     cells = [int(c) for c in rep.cells()[: a.parents]]
     parents = jax.tree.map(lambda x: jnp.asarray(x[np.asarray(cells)]), rep.genotypes)
-    one = jax.tree.map(lambda x: x[0], parents)
 
-    probe = greedy_rollout(team_env, nets, one, jax.random.PRNGKey(0), 1,
-                           Record(transitions=True)).transitions
-    # One genotype's one episode in the buffer's layout (episodes_to_segments takes a batch).
-    example = jax.tree.map(lambda x: x[0], episodes_to_segments(
-        jax.tree.map(lambda x: x[None], probe), cfg.network.hidden_size))
+    example = episode_segment_example(team_env, nets, cfg.network.hidden_size)
     buffer = fill_buffer(a.run, init_buffer(half_precision(example), cfg.emitter.buffer_episodes))
     print(f"{len(cells)} parents (cells {', '.join(map(str, cells))}), {int(buffer.size)} "
           f"replayed episodes from {a.run}; emitter: {cfg.emitter.gradient_steps} steps, tau "

@@ -33,7 +33,8 @@ from qmix_rl.devices import AXIS
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
-from qmix_rl.rollout import Transitions
+from qmix_rl.env import TeamEnv
+from qmix_rl.rollout import Record, Transitions, greedy_rollout
 from qmix_rl.shaping import stored_behaviour_bonus
 from qmix_rl.train import episode_gradient_updates
 
@@ -55,6 +56,21 @@ def episodes_to_segments(episodes: Transitions, hidden_size: int) -> Segment:
         done=flat(episodes.done), first=first, valid=flat(episodes.valid),
         hidden=jnp.zeros((n, agents, hidden_size)),
     )
+
+
+def episode_segment_example(team_env: TeamEnv, nets: TeamNetworks, hidden_size: int) -> Segment:
+    """Zeros shaped as one scored episode in the replay buffer's layout (no leading axis): what
+    sizes the PG emitter's buffer. Only shapes are traced, so nothing is rolled out."""
+
+    def one_segment(key):
+        episode = greedy_rollout(team_env, nets, nets.init(key), key, 1,
+                                 Record(transitions=True)).transitions
+        # episodes_to_segments takes a batch of genotypes: add that axis, take the one segment.
+        segments = episodes_to_segments(jax.tree.map(lambda x: x[None], episode), hidden_size)
+        return jax.tree.map(lambda x: x[0], segments)
+
+    shapes = jax.eval_shape(one_segment, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
 class QmixEmitterState(EmitterState):

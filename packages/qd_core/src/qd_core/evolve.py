@@ -20,14 +20,13 @@ from qdax.core.map_elites import MAPElites
 from qdax.utils.metrics import default_qd_metrics
 
 from qd_core.config import EvolveConfig
-from qd_core.emitters import episodes_to_segments, make_emitter
+from qd_core.emitters import episode_segment_example, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team, score_team_fitness
 from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.rollout import Record, greedy_rollout
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), SPEC "QD part"
 # Per cell, the envs its elite's stored fitness was averaged over (kept when re-scoring).
@@ -191,17 +190,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
             genotypes, fitnesses, descriptors, centroids, extra_scores=extra_scores,
             keys_extra_scores=(SCORED_ENVS,) if cfg.rescore_every else ())
 
-    # One scored episode in the buffer's layout sizes the replay buffer.
-    probe = jax.eval_shape(
-        lambda k: greedy_rollout(team_env, nets, nets.init(k), k, 1, Record(transitions=True)),
-        jax.random.PRNGKey(0),
-    ).transitions
-    example = jax.eval_shape(
-        lambda t: jax.tree.map(lambda x: x[0], episodes_to_segments(
-            jax.tree.map(lambda x: x[None], t), cfg.network.hidden_size)),
-        probe,
-    )
-    example = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), example)
+    example = episode_segment_example(team_env, nets, cfg.network.hidden_size)
     parts = dict(
         scoring_function=scoring_function,
         emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh, GRID_SHAPE),
