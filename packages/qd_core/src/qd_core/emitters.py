@@ -30,10 +30,10 @@ from qd_core.config import EmitterConfig
 from qd_core.selection import FrontierSelector
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.devices import AXIS
+from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
-from qmix_rl.env import TeamEnv
 from qmix_rl.rollout import Record, Transitions, greedy_rollout
 from qmix_rl.shaping import stored_behaviour_bonus
 from qmix_rl.train import episode_gradient_updates
