@@ -8,10 +8,12 @@ is reported separately and excluded from the rates. The process follows `qd evol
 
 Gradient steps pack the minibatch's episodes (qmix_rl.packing), so their cost follows episode
 lengths: random teams' episodes are short. `--replay-from RUN_DIR` fills the buffer with the
-episodes of another run's `run_state.safetensors` (any network size) for a realistic mix.
+episodes of another run's `run_state.safetensors` (any network size) for a realistic mix;
+only runs with PG offspring keep episodes (e.g. `qd evolve --seed-policy builtin:2s3z`, the
+CLI's defaults), not the demo and `hour` presets.
 
     uv run python bench/evolve_throughput.py [--hidden-size 64] [--iterations 5]
-        [--replay-from runs/demo/evolve] [--no-packing] [--matmul-dtype bfloat16]
+        [--replay-from runs/evo] [--no-packing] [--matmul-dtype bfloat16]
         [--pg-aim neighbours]
 """
 
@@ -66,6 +68,10 @@ def fill_buffer(run_dir: Path, buffer, chunk: int = 250):
     buffer = buffer._replace(position=jnp.int32(0), size=jnp.int32(0))
     add_in_place = jax.jit(add, donate_argnums=0)
     with safe_open(str(run_dir / RUN_STATE_FILE), framework="numpy") as f:
+        if prefix + "size" not in f.keys():
+            # Runs without PG offspring (the demo and `hour` presets) keep no episodes.
+            raise SystemExit(f"{run_dir / RUN_STATE_FILE} holds no replay buffer: give a run "
+                             "with PG offspring (--pg-offspring 1 or more)")
         n = min(buffer.capacity, int(f.get_tensor(prefix + "size")))
         for start in range(0, n, chunk):
             part = slice(start, min(start + chunk, n))

@@ -1,12 +1,13 @@
 """How far one PG offspring lands from its parent, per learning rate of the PG emitter.
 
-Takes a finished run's best elites as parents and its replay buffer as their data, trains one
+Takes a finished run's best elites as parents and its replay buffer as their data (a run
+with PG offspring: the demo and `hour` presets have none and keep no replay buffer), trains one
 offspring of each at every `--learning-rate` (the same minibatches and keys for all rates,
 the run's other emitter settings, tau included), and plays parents and offspring on the same
 `--envs` fresh envs. Prints, per rate, how far the weights moved, how far the behaviour
 moved, how often the offspring lands in another cell, and what it does to the win rate.
 
-    uv run python bench/pg_step_size.py --run runs/hour/evolve [--parents 16] [--envs 256]
+    uv run python bench/pg_step_size.py --run runs/evo [--parents 16] [--envs 256]
         [--learning-rate 5e-5 --learning-rate 5e-4 ...]
 """
 
