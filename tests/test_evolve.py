@@ -394,7 +394,8 @@ def test_a_search_without_pg_offspring_resumes_exactly(tmp_path):
                       emitter=EmitterConfig(pg_offspring=0, ga_offspring=4))
     four = replace(ga_only, total_steps=4 * 4 * 2 * 100)
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
-    straight.mkdir(), stopped.mkdir()
+    straight.mkdir()
+    stopped.mkdir()
     run_evolution(four, straight)
     run_evolution(replace(four, total_steps=2 * 4 * 2 * 100), stopped)
     assert run_evolution(four, stopped, resume=True)["iteration"] == 4
