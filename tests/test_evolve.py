@@ -23,7 +23,7 @@ from qmix_rl.devices import make_mesh
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
-from qd_core.scoring import score_team, score_team_fitness
+from qd_core.scoring import score_team, score_team_again, score_team_fitness
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
 from qmix_rl.rollout import behaviour_descriptors, greedy_rollout
@@ -236,26 +236,40 @@ def test_confirmation_judges_entrants_on_both_scores_and_keeps_a_stronger_elite(
     n, m = CFG.num_envs, CFG.confirm_envs
     extra = {SCORED_ENVS: jnp.full((3,), n, jnp.int32)}
     key = jax.random.PRNGKey(11)
-    fitness, extra_after = evolution.confirm(repertoire, first, descriptors, extra,
-                                             offspring, key)
+    fitness, placed, extra_after = evolution.confirm(repertoire, first, descriptors, extra,
+                                                     offspring, key)
 
     keys = jax.random.split(key, 3)  # one per genotype, as the batch is scored
-    fresh = [float(score_team_fitness(evolution.team_env, evolution.nets,
-                                      jax.tree.map(lambda x, i=i: x[i], offspring), keys[i], m))
+    again = [score_team_again(evolution.team_env, evolution.nets,
+                              jax.tree.map(lambda x, i=i: x[i], offspring), keys[i], m)
              for i in range(3)]
+    fresh = [float(a.fitness) for a in again]
+    assert fresh == pytest.approx(
+        [float(score_team_fitness(evolution.team_env, evolution.nets,
+                                  jax.tree.map(lambda x, i=i: x[i], offspring), keys[i], m))
+         for i in range(3)], abs=1e-6)
+    # An entrant's descriptors pool both looks, so its cell is decided on all its battles;
+    # a non-entrant keeps its first descriptors.
+    placed = np.asarray(placed)
+    for i in (0, 2):
+        np.testing.assert_allclose(
+            placed[i], (n * np.asarray(descriptors[i]) + m * np.asarray(again[i].descriptors))
+            / (n + m), atol=1e-6)
+    np.testing.assert_array_equal(placed[1], np.asarray(descriptors[1]))
     assert fresh[2] < 1.9  # a tiny random team: far weaker than the elite it challenges
     fitness = np.asarray(fitness)
     assert fitness[0] == pytest.approx((n * 10.0 + m * fresh[0]) / (n + m), abs=1e-5)
     assert fitness[1] == -100.0  # not entering: it keeps its first score
     assert fitness[2] == pytest.approx((n * 2.01 + m * fresh[2]) / (n + m), abs=1e-5)
     np.testing.assert_array_equal(np.asarray(extra_after[SCORED_ENVS]), [n + m, n, n + m])
-    added = repertoire.add(offspring, descriptors, jnp.asarray(fitness), extra_after)
+    added = repertoire.add(offspring, jnp.asarray(placed), jnp.asarray(fitness), extra_after)
     after = np.asarray(added.fitnesses).reshape(-1)
     assert after[held] == 2.0  # the lucky challenger did not displace it
-    assert after[empty] == pytest.approx(fitness[0])
+    entered = int(cell_index(jnp.asarray(placed[0])))
+    assert after[entered] == pytest.approx(fitness[0])
     # With no entrant (all below a filled cell's elite), every score stays the first.
-    none, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0),
-                                jnp.asarray(centroids[[held] * 3]), extra, offspring, key)
+    none, _, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0),
+                                   jnp.asarray(centroids[[held] * 3]), extra, offspring, key)
     np.testing.assert_array_equal(np.asarray(none), -100.0)
 
 

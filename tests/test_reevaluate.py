@@ -15,7 +15,8 @@ from qd_core.repertoire import load_repertoire
 from qd_core.scoring import fitness_from_stats
 from qmix_rl.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.rollout import greedy_rollout
+from qd_core.grid import cell_index
+from qmix_rl.rollout import behaviour_descriptors, greedy_rollout
 
 ENVS = 32
 
@@ -44,6 +45,14 @@ def test_reevaluation_matches_an_independent_rollout(rep, table):
         assert row["mean_return"] == pytest.approx(float(np.mean(plain.episode_return)), abs=1e-5)
         assert row["mean_allies_alive"] == pytest.approx(float(np.mean(plain.allies_alive)))
         assert row["fitness"] == pytest.approx(float(fitness_from_stats(plain, 5)), abs=1e-5)
+        # The descriptors of the same episodes, and the cell they fall in; the stored ones
+        # (the synthetic repertoire stores each cell's centre) are kept beside them.
+        played = np.asarray(behaviour_descriptors(plain))
+        assert [row["movement_share"], row["ally_spread"]] == pytest.approx(played.tolist(),
+                                                                           abs=1e-6)
+        assert row["played_cell"] == int(cell_index(played))
+        assert [row["stored_movement_share"], row["stored_ally_spread"]] == pytest.approx(
+            rep.descriptor[cell].tolist())
 
 
 def test_the_trained_team_wins_and_the_random_one_does_not(table):

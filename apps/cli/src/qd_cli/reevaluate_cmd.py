@@ -103,7 +103,7 @@ def reevaluate(
     write_reevaluation(table, out)
     heatmap = Path(run_dir) / WIN_RATE_HEATMAP_FILE
     atomic_write_bytes(heatmap, win_rate_heatmap_png(
-        table, f"Re-evaluated win rate ({num_envs} envs per elite)"))
+        table, f"Re-evaluated win rate where each team plays ({num_envs} envs per elite)"))
     print_table(table)
     console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out} "
                   f"and {heatmap}")
@@ -112,15 +112,17 @@ def reevaluate(
 
 def print_table(table) -> None:
     view = Table(title="Re-evaluated elites", header_style="bold")
-    for name in ("cell", "movement, spread", "stored fit.", "fitness", "win rate (95% CI)",
-                 "return", "allies alive"):
+    for name in ("cell", "plays in", "movement, spread (stored)", "stored fit.", "fitness",
+                 "win rate (95% CI)", "return", "allies alive"):
         view.add_column(name, justify="right", no_wrap=True)
     view.add_column("tags (share of episodes)", min_width=30)
     from playstyle_eval.reevaluate import win_rate_text
 
     for r in table.to_dict("records"):
         view.add_row(
-            str(r["cell"]), f"{r['movement_share']:.2f}, {r['ally_spread']:.2f}",
+            str(r["cell"]), str(r["played_cell"]),
+            f"{r['movement_share']:.2f}, {r['ally_spread']:.2f} "
+            f"({r['stored_movement_share']:.2f}, {r['stored_ally_spread']:.2f})",
             f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
             f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r["tags"] or "-",
         )

@@ -1,5 +1,7 @@
 """Re-evaluation: every chosen elite plays the same fresh envs, all elites in one compiled
-call, and gets its fitness again, a win rate with a 95 % interval and its playstyle tags.
+call, and gets its fitness again, a win rate with a 95 % interval, its playstyle tags and
+its descriptors measured on those same episodes, so that it can be counted in the cell
+where it plays (`played_cell`), not only in the one its luckiest scoring stored it in.
 
 The elites are mapped with `lax.map(..., batch_size=...)`: each batch of elites is vmapped
 through the shared greedy rollout and tagged at once, so only one batch's unit traces
@@ -23,7 +25,8 @@ from playstyle_eval.tags import (
     TAG_NAMES, TagThresholds, UnitTable, describe_tags, tag_episodes,
 )
 from qd_core.repertoire import Repertoire, RepertoireError
-from qd_core.scoring import fitness_from_stats
+from qd_core.grid import cell_index
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats
 from qmix_rl.fileio import atomic_write_csv
 from qmix_rl.config import NetworkConfig
 from qmix_rl.env import TeamEnv, TeamSpec
@@ -31,6 +34,10 @@ from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import Record, greedy_rollout
 
 REEVALUATION_FILE = "reevaluation.csv"
+# What every reader relies on; `played_cell` and the stored descriptors came with counting
+# each elite where it plays, so older tables are refused with the command that remakes them.
+REQUIRED_COLUMNS = ("cell", "played_cell", "stored_movement_share", "stored_ally_spread",
+                    "movement_share", "ally_spread", "fitness", "win_rate", "tags")
 # Re-evaluation keys are folded away from the evolve stream so its envs are fresh.
 REEVALUATION_STREAM = 0x5EE
 
@@ -106,22 +113,29 @@ def wilson_interval(wins: int, n: int, z: float = 1.959964) -> tuple[float, floa
 
 def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = ReevaluationConfig(),
                thresholds: TagThresholds = TagThresholds()) -> pd.DataFrame:
-    """One row per elite: stored and re-evaluated scores, win rate with its 95 % interval,
-    and per tag the share of episodes in which it fired."""
+    """One row per elite: stored and re-evaluated scores and descriptors, the cell of the
+    re-evaluated descriptors (`played_cell`), win rate with its 95 % interval, and per tag
+    the share of episodes in which it fired."""
     cfg.validate()
     evaluate = make_reevaluator(rep.spec, rep.network, cfg.num_envs, cfg.elite_batch, thresholds)
     stacked = jax.tree.map(lambda x: jnp.asarray(x[np.asarray(cells)]), rep.genotypes)
     stats, fired = jax.device_get(evaluate(stacked, reevaluation_key(cfg.seed)))
     fitness = np.asarray(fitness_from_stats(stats, rep.spec.num_agents))
     rates = np.asarray(fired).mean(axis=-1)  # (K, tags)
+    # Pooled over the re-evaluation episodes, as scoring pools over its own.
+    played = np.asarray(descriptors_from_stats(stats))  # (K, 2)
+    played_cells = np.asarray(cell_index(played))
     rows = []
     for i, cell in enumerate(cells):
         wins = int(np.sum(stats.won[i]))
         low, high = wilson_interval(wins, cfg.num_envs)
         row = {
             "cell": int(cell),
-            "movement_share": float(rep.descriptor[cell, 0]),
-            "ally_spread": float(rep.descriptor[cell, 1]),
+            "played_cell": int(played_cells[i]),
+            "stored_movement_share": float(rep.descriptor[cell, 0]),
+            "stored_ally_spread": float(rep.descriptor[cell, 1]),
+            "movement_share": float(played[i, 0]),
+            "ally_spread": float(played[i, 1]),
             "stored_fitness": float(rep.fitness[cell]),
             "fitness": float(fitness[i]),
             "win_rate": wins / cfg.num_envs,
@@ -155,8 +169,9 @@ def read_reevaluation(path: Path) -> pd.DataFrame:
     except (OSError, ValueError) as e:  # pandas' parser errors are ValueErrors
         raise RepertoireError(f"{str(path)!r} is not a readable re-evaluation table: {e}; "
                               f"re-create it with `qd reevaluate --overwrite`") from None
-    missing = {"cell", "fitness", "win_rate", "tags"} - set(table.columns)
+    missing = set(REQUIRED_COLUMNS) - set(table.columns)
     if missing:
-        raise RepertoireError(f"{str(path)!r} is not a re-evaluation table (missing "
-                              f"{', '.join(sorted(missing))})")
+        raise RepertoireError(f"{str(path)!r} is not a re-evaluation table of this version "
+                              f"(missing {', '.join(sorted(missing))}); re-create it with "
+                              f"`qd reevaluate --overwrite`")
     return table

@@ -95,15 +95,18 @@ def _reevaluation_table(run_dir: Path) -> str:
     if not path.is_file():
         return _missing("re-evaluation", f"qd reevaluate {run_dir}")
     table = read_reevaluation(path)
-    head = ("cell", "movement share", "ally spread", "stored fitness", "fitness",
-            "win rate (95% CI)", "mean return", "allies alive", "episodes")
+    head = ("cell", "plays in", "movement share (stored)", "ally spread (stored)",
+            "stored fitness", "fitness", "win rate (95% CI)", "mean return", "allies alive",
+            "episodes")
     out = ["<table><tr>", *(f"<th>{h}</th>" for h in head), '<th class="tags">tags</th>']
     out += [f'<th title="{html.escape(TAG_LABELS[n])}">{html.escape(TAG_LABELS[n])}</th>'
             for n in TAG_NAMES if f"tag_{n}" in table.columns]
     out.append("</tr>")
     for r in table.to_dict("records"):
         cells = (
-            r["cell"], f"{r['movement_share']:.2f}", f"{r['ally_spread']:.2f}",
+            r["cell"], r["played_cell"],
+            f"{r['movement_share']:.2f} ({r['stored_movement_share']:.2f})",
+            f"{r['ally_spread']:.2f} ({r['stored_ally_spread']:.2f})",
             f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
             f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r.get("episodes", ""),
         )
@@ -125,13 +128,15 @@ def _repertoire_quality(run_dir: Path) -> str:
         return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
     table = read_reevaluation(path)
     summary = summarize_repertoire(table, TagThresholds().min_episode_share)
-    png = win_rate_heatmap_png(table, "Re-evaluated win rate per cell")
+    png = win_rate_heatmap_png(table, "Re-evaluated win rate, each team where it plays")
     note = (f" ({int(table['episodes'].iloc[0])} fresh envs per elite)"
             if "episodes" in table.columns and len(table) else "")
     return (f"<p><b>{html.escape(summary.line())}</b>{html.escape(note)}.</p>"
             f'<img src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}" '
             f'alt="win-rate heat map">'
-            "<p>Grey cells are empty or were not re-evaluated; "
+            "<p>Each elite is drawn in the cell of the descriptors it showed on the "
+            "re-evaluation's episodes (<i>plays in</i> below), the stronger of two in one "
+            "cell; grey cells hold no re-evaluated team; "
             f"<code>qd reevaluate {html.escape(str(run_dir))} --all-cells</code> covers every "
             "filled cell.</p>")
 
@@ -192,7 +197,7 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
         f"<p>Scenario <b>{html.escape(str(evolve.get('scenario', '?')))}</b>; seed policies: "
         f"{html.escape(', '.join(seeds) or 'none')}.</p>",
         _metrics_summary(run_dir),
-        "<h2>Strong cells: the re-evaluated win rate over the grid</h2>",
+        "<h2>Strong cells: the re-evaluated win rate where each team plays</h2>",
         _repertoire_quality(run_dir),
         "<h2>Fitness over the grid</h2>",
         "<p>x: movement share, y: ally spread; cell index = column + 10 x row.</p>",

@@ -2,8 +2,13 @@
 the grid they reach, and how many different playstyles they show.
 
 "Strong" reads the re-evaluated win rate (fresh envs, `qd reevaluate`), never the stored
-16-env fitness, which is the luckiest of the many estimates a cell has seen. Playstyles are
-compared as sets of tag names, so "Focus fire 92%" and "Focus fire 81%" are one style.
+16-env fitness, which is the luckiest of the many estimates a cell has seen. A cell is
+counted where its team *plays*: the cell of the descriptors measured on the re-evaluation's
+own episodes (`played_cell`), not the stored cell, which the same luck chose. Two elites
+that play in one cell are one team of that cell, the one with the higher win rate. The
+stored-cell count stays beside it, as the figure a reader of QDax's own metrics knows.
+Playstyles are compared as sets of tag names, so "Focus fire 92%" and "Focus fire 81%" are
+one style.
 """
 
 from __future__ import annotations
@@ -23,20 +28,23 @@ WIN_RATE_HEATMAP_FILE = "winrate_heatmap.png"
 
 @dataclass(frozen=True)
 class RepertoireSummary:
-    evaluated: int  # re-evaluated cells
-    strong_cells: tuple[int, ...]
+    evaluated: int  # re-evaluated elites
+    strong_cells: tuple[int, ...]  # cells where a strong team plays
     columns: tuple[int, ...]  # movement-share columns the strong cells span
     rows: tuple[int, ...]  # ally-spread rows the strong cells span
-    tag_sets: tuple[tuple[str, ...], ...]  # distinct tag sets of the strong cells
+    tag_sets: tuple[tuple[str, ...], ...]  # distinct tag sets of the strong cells' teams
+    stored_strong_cells: tuple[int, ...] = ()  # strong elites by their stored cell
     strong_win_rate: float = STRONG_WIN_RATE
 
     def line(self) -> str:
         """One line for the CLI and the report."""
         styles = " | ".join(" + ".join(s) for s in self.tag_sets) or "none"
         return (f"{len(self.strong_cells)} strong cells (win rate >= "
-                f"{100 * self.strong_win_rate:.0f}%) of {self.evaluated} re-evaluated, spanning "
-                f"{len(self.columns)} movement-share columns and {len(self.rows)} spread rows, "
-                f"with {len(self.tag_sets)} distinct tag sets: {styles}")
+                f"{100 * self.strong_win_rate:.0f}%, each team in the cell where it plays; "
+                f"{len(self.stored_strong_cells)} by stored cell) of {self.evaluated} "
+                f"re-evaluated, spanning {len(self.columns)} movement-share columns and "
+                f"{len(self.rows)} spread rows, with {len(self.tag_sets)} distinct tag sets: "
+                f"{styles}")
 
 
 def tag_set(row: dict, min_episode_share: float) -> tuple[str, ...]:
@@ -47,30 +55,43 @@ def tag_set(row: dict, min_episode_share: float) -> tuple[str, ...]:
     return names or (NO_TAGS,)
 
 
+def played_repertoire(table: pd.DataFrame) -> pd.DataFrame:
+    """The repertoire as its teams play: one row per `played_cell`, the elite with the
+    highest re-evaluated win rate there (ties: the higher re-evaluated fitness, then the
+    lower stored cell), indexed by played cell."""
+    ranked = table.sort_values(["played_cell", "win_rate", "fitness", "cell"],
+                               ascending=[True, False, False, True], kind="stable")
+    return ranked.drop_duplicates("played_cell").set_index("played_cell", drop=False)
+
+
 def summarize_repertoire(table: pd.DataFrame, min_episode_share: float = 0.5,
                          strong_win_rate: float = STRONG_WIN_RATE) -> RepertoireSummary:
-    """Summarise a re-evaluation table (`reevaluate`'s rows: cell, win_rate, tag_<rule>)."""
+    """Summarise a re-evaluation table (`reevaluate`'s rows: cell, played_cell, win_rate,
+    fitness, tag_<rule>), counting each team in the cell where it plays."""
     cols = GRID_SHAPE[1]
-    records = table.to_dict("records")
-    strong = sorted(int(r["cell"]) for r in records if float(r["win_rate"]) >= strong_win_rate)
-    sets = {tag_set(r, min_episode_share) for r in records
-            if float(r["win_rate"]) >= strong_win_rate}
+    played = played_repertoire(table).to_dict("records")
+    strong_rows = [r for r in played if float(r["win_rate"]) >= strong_win_rate]
+    strong = sorted(int(r["played_cell"]) for r in strong_rows)
+    stored = sorted(int(r["cell"]) for r in table.to_dict("records")
+                    if float(r["win_rate"]) >= strong_win_rate)
     return RepertoireSummary(
-        evaluated=len(records),
+        evaluated=len(table),
         strong_cells=tuple(strong),
         columns=tuple(sorted({c % cols for c in strong})),
         rows=tuple(sorted({c // cols for c in strong})),
-        tag_sets=tuple(sorted(sets)),
+        tag_sets=tuple(sorted({tag_set(r, min_episode_share) for r in strong_rows})),
+        stored_strong_cells=tuple(stored),
         strong_win_rate=strong_win_rate,
     )
 
 
 def win_rate_heatmap_png(table: pd.DataFrame, title: str) -> bytes:
-    """The re-evaluated win rate per cell as a PNG; cells not re-evaluated stay grey."""
+    """The re-evaluated win rate per cell where the teams play (`played_repertoire`) as a
+    PNG; cells where no re-evaluated team plays stay grey."""
     from qd_core.plots import figure_png, grid_figure
 
     values = np.full(GRID_SHAPE[0] * GRID_SHAPE[1], np.nan)
-    for r in table.to_dict("records"):
-        values[int(r["cell"])] = 100 * float(r["win_rate"])
+    for r in played_repertoire(table).to_dict("records"):
+        values[int(r["played_cell"])] = 100 * float(r["win_rate"])
     return figure_png(grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
                                   colorbar_label="re-evaluated win rate (%)", dark_below=70.0))

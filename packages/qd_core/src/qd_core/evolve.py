@@ -22,7 +22,7 @@ from qdax.utils.metrics import default_qd_metrics
 from qd_core.config import EvolveConfig
 from qd_core.emitters import episode_segment_example, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
-from qd_core.scoring import score_team, score_team_fitness
+from qd_core.scoring import score_team, score_team_again, score_team_fitness
 from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
@@ -52,9 +52,10 @@ class Evolution(NamedTuple):
     # every cfg.rescore_every iterations (needs a repertoire made with rescore_every > 0).
     rescore: Callable
     # (repertoire, fitnesses, descriptors, extra_scores, genotypes, key) -> (fitnesses,
-    # extra_scores): the offspring whose scores would take a cell scored again on
-    # cfg.confirm_envs fresh envs, their fitness the env-weighted mean of both scores; what
-    # each iteration does between scoring and adding when cfg.confirm_envs > 0.
+    # descriptors, extra_scores): the offspring whose scores would take a cell scored again
+    # on cfg.confirm_envs fresh envs, their fitness and descriptors the env-weighted means
+    # of both scores; what each iteration does between scoring and adding when
+    # cfg.confirm_envs > 0.
     confirm: Callable
 
 
@@ -72,7 +73,7 @@ class ConfirmingMAPElites(MAPElites):
         key, k_score = jax.random.split(key)
         fitnesses, descriptors, extra_scores = self._scoring_function(genotypes, k_score)
         # The key QDax's own update leaves unused: the plain search's keys stay as they are.
-        fitnesses, extra_scores = self._confirm(
+        fitnesses, descriptors, extra_scores = self._confirm(
             repertoire, fitnesses, descriptors, extra_scores, genotypes, key)
         return self.tell(genotypes=genotypes, fitnesses=fitnesses, descriptors=descriptors,
                          repertoire=repertoire, emitter_state=emitter_state,
@@ -139,7 +140,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     score_elites_again = each_genotype(
         lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))
     score_entrants_again = each_genotype(
-        lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.confirm_envs))
+        lambda p, k: score_team_again(team_env, nets, p, k, cfg.confirm_envs))
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
@@ -166,8 +167,10 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     def confirm(repertoire: MapElitesRepertoire, fitnesses, descriptors, extra_scores,
                 genotypes: TeamParams, key):
         """Score again the offspring whose first score beats their cell's stored fitness
-        (an empty cell's is -inf) and give them the env-weighted mean of both scores. The
-        cell stays the one the first score's descriptors chose. The batch is scored only if
+        (an empty cell's is -inf) and give them the env-weighted means of both scores, for
+        the fitness and for the descriptors: the cell an entrant is added to is decided on
+        all of its battles, so that the few of its first score do not place it by luck (it
+        then competes with that cell's elite, as QDax adds it). The batch is scored only if
         one of it would enter (fixed shapes: then all of it), and the others keep their
         first score."""
         first, scored = fitnesses.reshape(-1), extra_scores[SCORED_ENVS]
@@ -175,13 +178,17 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         entering = first > repertoire.fitnesses.reshape(-1)[cells]
 
         def judge_again(_):
-            pooled, pooled_envs = pool_scores(first, scored, score_entrants_again(genotypes, key),
-                                              cfg.confirm_envs)
-            return jnp.where(entering, pooled, first), jnp.where(entering, pooled_envs, scored)
+            again = score_entrants_again(genotypes, key)
+            pooled, pooled_envs = pool_scores(first, scored, again.fitness, cfg.confirm_envs)
+            placed, _ = pool_scores(descriptors, scored[:, None], again.descriptors,
+                                    cfg.confirm_envs)
+            return (jnp.where(entering, pooled, first), jnp.where(entering, pooled_envs, scored),
+                    jnp.where(entering[:, None], placed, descriptors))
 
-        judged, scored = jax.lax.cond(jnp.any(entering), judge_again,
-                                      lambda _: (first, scored), None)
-        return judged.reshape(fitnesses.shape), {**extra_scores, SCORED_ENVS: scored}
+        judged, scored, placed = jax.lax.cond(jnp.any(entering), judge_again,
+                                              lambda _: (first, scored, descriptors), None)
+        return (judged.reshape(fitnesses.shape), placed.astype(descriptors.dtype),
+                {**extra_scores, SCORED_ENVS: scored})
 
     def init_repertoire(genotypes, fitnesses, descriptors, centroids, extra_scores):
         # QDax's MAPElites passes extra_scores positionally, where MapElitesRepertoire.init

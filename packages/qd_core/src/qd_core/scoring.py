@@ -23,7 +23,7 @@ from qmix_rl.rollout import (
 )
 
 __all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team",
-           "score_team_fitness"]
+           "score_team_again", "score_team_fitness"]
 
 
 class Scores(NamedTuple):
@@ -54,6 +54,16 @@ def score_team(
         descriptors=descriptors_from_stats(result.stats),
     )
     return scores, result.transitions
+
+
+def score_team_again(
+    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int
+) -> Scores:
+    """Fitness and descriptors of one genotype over `num_envs` fresh envs, recording no
+    episodes: a second look at a team already scored."""
+    stats = greedy_rollout(team_env, nets, params, key, num_envs).stats
+    return Scores(fitness=fitness_from_stats(stats, team_env.spec.num_agents),
+                  descriptors=descriptors_from_stats(stats))
 
 
 def score_team_fitness(
