@@ -1,5 +1,5 @@
-"""The `qd` command: pretrain, seeds, evolve, export-elite, reevaluate, league, render, report,
-run."""
+"""The `qd` command: pretrain, seeds, evolve, grow, export-elite, reevaluate, league, render,
+report, run."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import typer
 
 from qd_cli.common import CliError, console, fail
 from qd_cli.evolve_cmd import evolve, export_elite
+from qd_cli.grow_cmd import grow
 from qd_cli.league_cmd import league
 from qd_cli.pretrain_cmd import pretrain
 from qd_cli.reevaluate_cmd import reevaluate
@@ -27,13 +28,14 @@ app = typer.Typer(
 
 @app.callback()
 def _root() -> None:
-    """Pipeline: qd pretrain / qd seeds -> qd evolve -> qd reevaluate -> qd league ->
-    qd render -> qd report, or all of it: qd run --preset demo."""
+    """Pipeline: qd pretrain / qd seeds -> qd evolve (or both by itself: qd grow) ->
+    qd reevaluate -> qd league -> qd render -> qd report, or all of it: qd run --preset demo."""
 
 
 app.command()(pretrain)
 app.command()(seeds)
 app.command()(evolve)
+app.command()(grow)
 app.command("export-elite")(export_elite)
 app.command()(reevaluate)
 app.command()(league)

@@ -7,7 +7,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from qmix_rl.config import NetworkConfig, QmixLossConfig, check_matmul_dtype
+from qmix_rl.config import (
+    NetworkConfig, PretrainConfig, QmixLossConfig, SeedsConfig, check_matmul_dtype,
+    seed_pretrain_defaults,
+)
 
 PG_PARENTS = ("uniform", "frontier")  # see EmitterConfig.pg_parents
 PG_AIMS = ("return", "neighbours")  # see EmitterConfig.pg_aim
@@ -162,3 +165,88 @@ class EvolveConfig:
             if name in d:
                 d[name] = kind(**d[name])
         return cls(**d)
+
+
+# --- growth (qd_core.growth) ---------------------------------------------------------------
+
+def growth_seed_defaults() -> SeedsConfig:
+    """The shaping of a growth seed: `qd seeds`' recipe at 1e6 steps per seed, with the
+    spread term on (growth aims at cells, so at both descriptors)."""
+    return SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=1_000_000))
+
+
+def growth_evolve_defaults() -> EvolveConfig:
+    """The MAP-Elites stage of a round: the demo's search (five Iso+LineDD offspring,
+    32 scoring envs and 32 more for an entrant), no random teams; its length is
+    `GrowthConfig.evolve_iterations`."""
+    return EvolveConfig(total_steps=5 * 32 * 100, num_envs=32, confirm_envs=32,
+                        random_init=0, checkpoint_every=50, chunk_iterations=5,
+                        emitter=EmitterConfig(pg_offspring=0, ga_offspring=5))
+
+
+@dataclass(frozen=True)
+class GrowthConfig:
+    """One growth run. `seeds.init_policy` and `seeds.targets` are set per round; the
+    network sizes are the first starting team's."""
+
+    init_policies: tuple[str, ...] = ("builtin:2s3z",)
+    rounds: int = 4
+    budget_minutes: float = 0.0  # > 0: no round starts after this much run time
+    seeds_per_round: int = 6
+    evolve_iterations: int = 100  # MAP-Elites iterations per round
+    reach: float = 3.0
+    max_attempts: int = 2
+    placement_envs: int = 128
+    strong_win_rate: float = 0.8
+    seed: int = 0
+    seeds: SeedsConfig = field(default_factory=growth_seed_defaults)
+    evolve: EvolveConfig = field(default_factory=growth_evolve_defaults)
+
+    def __post_init__(self):  # JSON gives lists
+        object.__setattr__(self, "init_policies", tuple(self.init_policies))
+
+    def validate(self) -> None:
+        if not self.init_policies:
+            raise ValueError("give at least one starting team (--init-policy)")
+        for name in ("rounds", "seeds_per_round", "max_attempts", "placement_envs",
+                     "evolve_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.budget_minutes < 0:
+            raise ValueError(f"budget_minutes must be >= 0 (0: none), got {self.budget_minutes}")
+        if self.reach < 1:
+            raise ValueError(f"reach must be >= 1 (1 aims at the cell centre), got {self.reach}")
+        if not 0 <= self.strong_win_rate <= 1:
+            raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
+                             f"{self.strong_win_rate}")
+        self.seeds.train.validate()
+        if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
+            raise ValueError("the shaping weights must be positive")
+
+    def evolve_config(self, round_index: int, max_steps: int) -> EvolveConfig:
+        """Round `round_index`'s MAP-Elites: `evolve_iterations` long, its own seed."""
+        per_iteration = self.evolve.env_steps_per_iteration(max_steps)
+        return replace(self.evolve, total_steps=self.evolve_iterations * per_iteration,
+                       seed=self.seed * 1000 + round_index)
+
+    def with_options(self, seed_steps: int | None = None, **changes) -> "GrowthConfig":
+        """This config with fields replaced, and `seed_steps` as the shaping length."""
+        cfg = replace(self, **changes)
+        if seed_steps is not None:
+            cfg = replace(cfg, seeds=replace(cfg.seeds, train=replace(cfg.seeds.train,
+                                                                      total_steps=seed_steps)))
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "GrowthConfig":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown growth settings: {sorted(unknown)}")
+        seeds = dict(d.pop("seeds"))
+        seeds["train"] = PretrainConfig.from_dict(seeds["train"])
+        return cls(seeds=SeedsConfig(**seeds), evolve=EvolveConfig.from_dict(d.pop("evolve")),
+                   **d)

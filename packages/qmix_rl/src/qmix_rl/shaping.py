@@ -27,7 +27,7 @@ import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -164,8 +164,13 @@ class ShapedTeamEnv(TeamEnv):
 
 
 class SeedTrainer(NamedTuple):
-    # (key, init params) -> TrainState with a leading seed axis
+    # (key, init params) -> TrainState with a leading seed axis: one seed per cfg target,
+    # all from the same params
     init: Callable
+    # (key, stacked params (K, ...), targets (K,), spread targets (K,), spread weight ()) ->
+    # TrainState of K seeds, each from its own params toward its own targets (growth picks
+    # both per seed); the targets are arguments, so one compiled program serves any of them
+    init_each: Callable
     # (states, n updates) -> (states, mean loss per seed)
     run_updates: Callable
     # (stacked params, key) -> (win rate (K,), descriptors (K, 2)) on the plain env
@@ -188,20 +193,28 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     spread_weight = jnp.float32(cfg.spread_weight if cfg.spread_targets else 0.0)
 
     @jax.jit
-    def init(key, params: TeamParams) -> TrainState:
-        def one(key, target, spread_target):
+    def init_each(key, stacked: TeamParams, seed_targets, seed_spread_targets,
+                  seed_spread_weight) -> TrainState:
+        def one(key, params, target, spread_target):
             ts = trainer.init(key)
             n = train.num_envs
             env_state = ts.envs.env_state._replace(
                 target=jnp.full((n,), target), weight=jnp.full((n,), cfg.weight, jnp.float32),
                 spread_target=jnp.full((n,), spread_target),
-                spread_weight=jnp.full((n,), spread_weight))
+                spread_weight=jnp.full((n,), seed_spread_weight, jnp.float32))
             # Copies, not the same buffers: params and target are updated (donated) apart.
             return ts._replace(params=jax.tree.map(jnp.copy, params),
                                target_params=jax.tree.map(jnp.copy, params),
                                opt_state=tx.init(params),
                                envs=ts.envs._replace(env_state=env_state))
-        return jax.vmap(one)(jax.random.split(key, k), targets, spread_targets)
+        n_seeds = seed_targets.shape[0]
+        return jax.vmap(one)(jax.random.split(key, n_seeds), stacked,
+                             jnp.asarray(seed_targets, jnp.float32),
+                             jnp.asarray(seed_spread_targets, jnp.float32))
+
+    def init(key, params: TeamParams) -> TrainState:
+        stacked = jax.tree.map(lambda x: jnp.broadcast_to(x, (k, *jnp.shape(x))), params)
+        return init_each(key, stacked, targets, spread_targets, spread_weight)
 
     @jax.jit
     def run_updates(states: TrainState, n):
@@ -217,7 +230,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
         # One seed after another: every rollout is already batched over test envs.
         return jax.lax.map(one, stacked)
 
-    return SeedTrainer(init, run_updates, evaluate, train.num_updates)
+    return SeedTrainer(init, init_each, run_updates, evaluate, train.num_updates)
 
 
 def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable:
@@ -248,28 +261,40 @@ class SeedsProgress:
 
 
 def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None] = lambda p: None,
-              progress_chunks: int = 10) -> list[dict]:
+              progress_chunks: int = 10, starts: Optional[Sequence[TeamParams]] = None,
+              start_labels: Optional[Sequence[str]] = None) -> list[dict]:
     """Train one seed per target from `cfg.init_policy` and write into `out` (which must
     exist) seed_<i>.safetensors, seeds.csv (target, test win rate and descriptors of each
     seed on `train.test_envs` plain envs) and config.json. Nothing but config.json exists
-    before training ends; every file is written atomically. Returns the seeds.csv rows."""
+    before training ends; every file is written atomically. Returns the seeds.csv rows.
+
+    `starts` (one team per target, of `cfg.init_policy`'s scenario and sizes) trains each
+    seed from its own team instead, and `start_labels` names them in each seed's file."""
     out = Path(out)
     base = load_policy_checkpoint(cfg.init_policy)
     cfg = replace(cfg, train=replace(cfg.train, scenario=base.spec.scenario,
                                      network=base.network).resolved())
     cfg.validate()
+    k = len(cfg.targets)
+    if starts is not None and len(starts) != k:
+        raise ValueError(f"give one start team per target: {len(starts)} for {k} targets")
     team_env = TeamEnv(cfg.train.scenario)
     nets = TeamNetworks(team_env.spec, cfg.train.network, cfg.train.train_matmul_dtype)
     trainer = make_seed_trainer(cfg, nets)
     key = jax.random.PRNGKey(cfg.train.seed)
     k_init, k_test = jax.random.split(key)
-    params = jax.tree.map(jnp.asarray, base.params)
-    run_updates = compile_seed_updates(trainer, jax.eval_shape(trainer.init, k_init, params))
+    each = [base.params] * k if starts is None else list(starts)
+    stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
+                           *each)
+    spread_targets = jnp.asarray(cfg.spread_targets or (0.0,) * k, jnp.float32)
+    spread_weight = jnp.float32(cfg.spread_weight if cfg.spread_targets else 0.0)
+    init_args = (k_init, stacked, jnp.asarray(cfg.targets, jnp.float32), spread_targets,
+                 spread_weight)
+    run_updates = compile_seed_updates(trainer, jax.eval_shape(trainer.init_each, *init_args))
     atomic_write_text(out / SEEDS_CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
-    states = trainer.init(k_init, params)
+    states = trainer.init_each(*init_args)
     release_free_memory()
 
-    k = len(cfg.targets)
     per_update = cfg.train.steps_per_update * k
     chunk = max(1, trainer.num_updates // progress_chunks)
     done, start = 0, time.perf_counter()
@@ -290,7 +315,8 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
         seed_params = jax.tree.map(lambda x, i=i: x[i], states.params)
         spread_target = cfg.spread_targets[i] if cfg.spread_targets else None
         extra = {"behaviour_target": target, "behaviour_weight": cfg.weight,
-                 "init_policy": cfg.init_policy, "test_win_rate": float(won[i])}
+                 "init_policy": cfg.init_policy if start_labels is None else start_labels[i],
+                 "test_win_rate": float(won[i])}
         if spread_target is not None:
             extra.update(spread_target=spread_target, spread_weight=cfg.spread_weight)
         save_policy(out / seed_file(i), seed_params, team_env.spec, cfg.train.network,

@@ -1,0 +1,432 @@
+"""Growth: a repertoire that spreads over the grid by itself, from one strong team.
+
+A growth run alternates, round after round, what was done by hand with `qd seeds` and
+`qd evolve`:
+
+1. **place**: every team of the repertoire plays `placement_envs` fresh battles; its win
+   rate, eq 3.2 fitness and descriptors on those battles put it in the cell where it
+   plays, the stronger of two in one cell kept (`placement.csv`);
+2. **target**: every cell next to a strong one (8-neighbourhood) that holds no strong team
+   is a candidate, its start team the strongest strong neighbour; the round takes up to
+   `seeds_per_round` of them, cells tried fewer times first, then cells next along one
+   axis before diagonal ones, then the stronger start team (`targets.csv`). A cell is
+   tried at most `max_attempts` times;
+3. **shape**: one seed per target is trained from its start team toward the target cell's
+   centre, with qmix_rl.shaping's bonus on both descriptors. Winning pulls a team back
+   toward how it played, so the shaping target overshoots the cell: start + `reach` x
+   (centre - start), clipped to [0, 1]. All seeds train at once, vmapped (`seeds/`);
+4. **evolve**: MAP-Elites (Iso+LineDD by default) from the repertoire's teams and the new
+   seeds, every one scored afresh with the unshaped fitness and descriptors (`evolve/`).
+
+The last round's repertoire, metrics and figures are copied to the run directory, so
+`qd reevaluate`, `qd league`, `qd render` and `qd report` read a growth run as an evolve
+run; `lineage.csv` names for every elite the seed or starting team it is nearest to in
+parameter space (Iso+LineDD offspring differ from their parent by about 0.005 per weight,
+seeds by whole training runs), and what that seed was trained from and toward.
+
+Every stage writes its files atomically and the run records each finished stage in
+`grow_state.json`, so a run killed at any point continues with `resume` and ends with the
+same files: an unfinished shaping stage is trained again from its start (it is
+deterministic), an unfinished evolve stage continues from its own run state.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qd_core.config import GrowthConfig
+from qd_core.grid import GRID_SHAPE, cell_index, grid_centroids
+from qd_core.repertoire import (
+    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_repertoire, read_run_state_info,
+)
+from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from qmix_rl.config import NetworkConfig
+from qmix_rl.env import TeamEnv
+from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.rollout import greedy_rollout
+
+GROW_STATE_FILE = "grow_state.json"
+LINEAGE_FILE = "lineage.csv"
+PLACEMENT_FILE = "placement.csv"
+TARGETS_FILE = "targets.csv"
+# Placement keys are folded away from every other stream, so its battles are fresh.
+PLACEMENT_STREAM = 0x9A0
+
+
+# --- placement and targets (pure, on numpy) -------------------------------------------------
+
+@dataclass(frozen=True)
+class PlacedTeam:
+    team: int  # index in the round's team list
+    label: str
+    stored_cell: int  # -1 for a team not yet in a repertoire
+    played_cell: int
+    win_rate: float
+    fitness: float
+    movement_share: float
+    ally_spread: float
+
+
+@dataclass(frozen=True)
+class Target:
+    cell: int
+    start: PlacedTeam
+    movement_share: float  # the shaping targets
+    ally_spread: float
+    attempt: int  # 1 for a cell's first try
+
+
+def played_view(placed: Sequence[PlacedTeam]) -> dict[int, PlacedTeam]:
+    """One team per played cell: the highest win rate, then fitness, then lowest index."""
+    best: dict[int, PlacedTeam] = {}
+    for t in sorted(placed, key=lambda t: (-t.win_rate, -t.fitness, t.team)):
+        best.setdefault(t.played_cell, t)
+    return best
+
+
+def neighbours(cell: int, grid_shape: tuple[int, int] = GRID_SHAPE) -> list[tuple[int, bool]]:
+    """The 8-neighbourhood of a cell as (cell, diagonal), inside the grid."""
+    rows, cols = grid_shape
+    r, c = divmod(cell, cols)
+    out = []
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if (dr or dc) and 0 <= r + dr < rows and 0 <= c + dc < cols:
+                out.append(((r + dr) * cols + c + dc, bool(dr and dc)))
+    return out
+
+
+def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count: int,
+                   strong_win_rate: float, max_attempts: int, reach: float,
+                   grid_shape: tuple[int, int] = GRID_SHAPE) -> list[Target]:
+    """The round's targets (module docstring, step 2), at most `count`."""
+    view = played_view(placed)
+    strong = {c: t for c, t in view.items() if t.win_rate >= strong_win_rate}
+    # cell -> (diagonal from its best start, start); the best start is the strongest.
+    options: dict[int, tuple[bool, PlacedTeam]] = {}
+    for cell, team in strong.items():
+        for n, diagonal in neighbours(cell, grid_shape):
+            if n in strong or attempts.get(n, 0) >= max_attempts:
+                continue
+            known = options.get(n)
+            rank = (-team.win_rate, -team.fitness, team.team)
+            if known is None or rank < (-known[1].win_rate, -known[1].fitness, known[1].team):
+                options[n] = (diagonal, team)
+    ranked = sorted(options.items(), key=lambda kv: (
+        attempts.get(kv[0], 0), kv[1][0], -kv[1][1].win_rate, -kv[1][1].fitness, kv[0]))
+    centroids = np.asarray(grid_centroids(grid_shape))
+    targets = []
+    for cell, (_, start) in ranked[:count]:
+        aim = np.array([start.movement_share, start.ally_spread])
+        aim = np.clip(aim + reach * (centroids[cell] - aim), 0.0, 1.0)
+        targets.append(Target(cell, start, float(aim[0]), float(aim[1]),
+                              attempts.get(cell, 0) + 1))
+    return targets
+
+
+# --- the compiled placement ---------------------------------------------------------------
+
+@lru_cache(maxsize=4)
+def _placement_fn(scenario: str, network: NetworkConfig, num_envs: int):
+    team_env = TeamEnv(scenario)
+    nets = TeamNetworks(team_env.spec, network)
+
+    def one(params, key):
+        stats = greedy_rollout(team_env, nets, params, key, num_envs).stats
+        return (jnp.mean(stats.won), fitness_from_stats(stats, team_env.spec.num_agents),
+                descriptors_from_stats(stats))
+
+    # Every team plays the same keys, so their differences are the policies'.
+    return jax.jit(lambda stacked, key: jax.lax.map(lambda p: one(p, key), stacked))
+
+
+def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequence[int],
+                scenario: str, network: NetworkConfig, num_envs: int, key) -> list[PlacedTeam]:
+    """Play every team on the same `num_envs` fresh envs; padded to a multiple of 8 teams so
+    that rounds of nearby sizes share one compiled program."""
+    n = len(teams)
+    padded = list(teams) + [teams[0]] * (-n % 8)
+    stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
+                           *padded)
+    won, fitness, desc = jax.device_get(_placement_fn(scenario, network, num_envs)(stacked, key))
+    cells = np.asarray(cell_index(jnp.asarray(desc[:n])))
+    return [PlacedTeam(i, labels[i], int(stored[i]), int(cells[i]), float(won[i]),
+                       float(fitness[i]), float(desc[i, 0]), float(desc[i, 1]))
+            for i in range(n)]
+
+
+# --- a growth run on disk -------------------------------------------------------------------
+
+@dataclass
+class GrowthProgress:
+    round: int  # 0-based
+    rounds: int
+    stage: str  # "place", "shape", "evolve", "done"
+    message: str
+    elapsed_s: float
+
+
+def round_dir(out: Path, r: int) -> Path:
+    return Path(out) / "rounds" / f"round_{r:02d}"
+
+
+def _read_state(out: Path) -> dict:
+    path = Path(out) / GROW_STATE_FILE
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise RepertoireError(f"{str(path)!r} is missing or damaged ({e}); start the growth "
+                              f"run again with --overwrite") from None
+
+
+def _write_state(out: Path, state: dict) -> None:
+    atomic_write_text(Path(out) / GROW_STATE_FILE, json.dumps(state, indent=2) + "\n")
+
+
+def read_growth_config(out: Path) -> GrowthConfig:
+    try:
+        return GrowthConfig.from_dict(_read_state(out)["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise RepertoireError(f"{str(Path(out) / GROW_STATE_FILE)!r} is damaged: {e}") from None
+
+
+def _round_teams(out: Path, r: int, initial: list[TeamParams], initial_labels: list[str]):
+    """The teams a round starts from: the starting teams in round 0, else the previous
+    round's repertoire (labels "cell N of round r-1")."""
+    if r == 0:
+        return initial, list(initial_labels), [-1] * len(initial)
+    rep = load_repertoire(round_dir(out, r - 1) / "evolve")
+    cells = sorted(int(c) for c in rep.cells())
+    teams = [rep.elite(c) for c in cells]
+    return teams, [f"round {r - 1} cell {c}" for c in cells], cells
+
+
+PLACEMENT_COLUMNS = ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness",
+                     "movement_share", "ally_spread")
+TARGET_COLUMNS = ("seed", "target_cell", "attempt", "start", "start_played_cell",
+                  "start_win_rate", "target_movement_share", "target_ally_spread")
+
+
+def _attempts(out: Path, r: int) -> dict[int, int]:
+    """How often each cell was a target in rounds before `r`."""
+    counts: dict[int, int] = {}
+    for past in range(r):
+        for row in _read_csv(round_dir(out, past) / TARGETS_FILE):
+            cell = int(row["target_cell"])
+            counts[cell] = counts.get(cell, 0) + 1
+    return counts
+
+
+def _read_csv(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def starting_teams(refs: Sequence[str]):
+    """The starting teams of `refs` (files, builtin:<name>, run directories), their network
+    sizes, labels and scenario (the first team's; every other must share it). Raises
+    qmix_rl's CheckpointError with the reason."""
+    from qmix_rl.checkpoint import load_policy_checkpoint, policy_files
+
+    first = load_policy_checkpoint(policy_files(refs[0])[0])
+    teams, network = load_seed_policies(refs, first.spec.scenario, first.network)
+    labels = []
+    for ref in refs:
+        files = policy_files(ref)
+        labels += [str(ref)] if len(files) == 1 else [f"{ref} #{i}" for i in range(len(files))]
+    return teams, network, labels, first.spec.scenario
+
+
+def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
+               on_progress: Callable[[GrowthProgress], None] = lambda p: None,
+               seed_progress: Optional[Callable] = None,
+               evolve_progress: Optional[Callable] = None) -> dict:
+    """Run (or with `resume`, continue) growth into `out`, which must exist. Returns a
+    summary: rounds run, why it stopped, the run's repertoire path."""
+    from qmix_rl.shaping import SEEDS_FILE, run_seeds
+
+    out = Path(out)
+    if resume:
+        state = _read_state(out)
+        cfg = GrowthConfig.from_dict(state["config"])
+    cfg.validate()
+    initial, network, labels, scenario = starting_teams(cfg.init_policies)
+    cfg = replace(cfg, evolve=replace(cfg.evolve, scenario=scenario, network=network))
+    if not resume:
+        state = {"config": cfg.to_dict(), "finished": [], "elapsed_s": 0.0, "stopped": None}
+        _write_state(out, state)
+    finished = {tuple(x) for x in state["finished"]}
+    start = time.perf_counter()
+    base_elapsed = float(state["elapsed_s"])
+
+    def elapsed() -> float:
+        return base_elapsed + time.perf_counter() - start
+
+    def done(r: int, stage: str) -> None:
+        finished.add((r, stage))
+        state["finished"] = sorted([list(x) for x in finished])
+        state["elapsed_s"] = round(elapsed(), 3)
+        _write_state(out, state)
+
+    def report(r: int, stage: str, message: str) -> None:
+        on_progress(GrowthProgress(r, cfg.rounds, stage, message, elapsed()))
+
+    stopped = "rounds"
+    for r in range(cfg.rounds):
+        rdir = round_dir(out, r)
+        if (r, "evolve") in finished:
+            continue
+        if (r, "place") not in finished and cfg.budget_minutes and \
+                elapsed() >= 60 * cfg.budget_minutes:
+            stopped = "budget"
+            break
+        rdir.mkdir(parents=True, exist_ok=True)
+        teams, team_labels, stored = _round_teams(out, r, initial, labels)
+        if (r, "place") not in finished:
+            report(r, "place", f"placing {len(teams)} teams on {cfg.placement_envs} fresh envs")
+            key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), PLACEMENT_STREAM + r)
+            placed = place_teams(teams, team_labels, stored, scenario, network,
+                                 cfg.placement_envs, key)
+            targets = choose_targets(placed, _attempts(out, r), cfg.seeds_per_round,
+                                     cfg.strong_win_rate, cfg.max_attempts, cfg.reach)
+            atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS,
+                             [asdict(p) for p in placed])
+            atomic_write_csv(rdir / TARGETS_FILE, TARGET_COLUMNS, [dict(
+                seed=i, target_cell=t.cell, attempt=t.attempt, start=t.start.label,
+                start_played_cell=t.start.played_cell, start_win_rate=t.start.win_rate,
+                target_movement_share=round(t.movement_share, 4),
+                target_ally_spread=round(t.ally_spread, 4)) for i, t in enumerate(targets)])
+            strong = sum(t.win_rate >= cfg.strong_win_rate for t in played_view(placed).values())
+            done(r, "place")
+            report(r, "place", f"{strong} strong cells where the teams play; "
+                               f"{len(targets)} targets: "
+                               + (", ".join(f"cell {t.cell} from {t.start.label}"
+                                            for t in targets) or "none"))
+        rows = _read_csv(rdir / TARGETS_FILE)
+        if not rows:
+            stopped = "no target left"
+            break
+        seeds_dir = rdir / "seeds"
+        if (r, "shape") not in finished and (seeds_dir / SEEDS_FILE).is_file():
+            done(r, "shape")  # killed after its last file, before the state said so
+        if (r, "shape") not in finished:
+            if seeds_dir.exists():
+                shutil.rmtree(seeds_dir)  # an unfinished stage: trained again from its start
+            seeds_dir.mkdir()
+            by_label = dict(zip(team_labels, teams))
+            report(r, "shape", f"training {len(rows)} seeds at once, "
+                               f"{cfg.seeds.train.total_steps:,} env steps each")
+            seeds_cfg = replace(
+                cfg.seeds, init_policy=cfg.init_policies[0],
+                targets=tuple(float(x["target_movement_share"]) for x in rows),
+                spread_targets=tuple(float(x["target_ally_spread"]) for x in rows),
+                train=replace(cfg.seeds.train, seed=cfg.seed * 1000 + r))
+            run_seeds(seeds_cfg, seeds_dir, seed_progress or (lambda p: None),
+                      starts=[by_label[x["start"]] for x in rows],
+                      start_labels=[x["start"] for x in rows])
+            done(r, "shape")
+            seeds = _read_csv(seeds_dir / SEEDS_FILE)
+            report(r, "shape", "; ".join(
+                f"seed {x['seed']} -> ({float(x['movement_share']):.2f}, "
+                f"{float(x['ally_spread']):.2f}) {100 * float(x['test_win_rate']):.0f}%"
+                for x in seeds))
+        seed_teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
+        seed_labels = [f"round {r} seed {i}" for i in range(len(seed_teams))]
+        evolve_dir = rdir / "evolve"
+        evolve_cfg = cfg.evolve_config(r, TeamEnv(scenario).spec.max_steps)
+        continuing = (evolve_dir / RUN_STATE_FILE).is_file()
+        if continuing:
+            try:
+                read_run_state_info(evolve_dir / RUN_STATE_FILE)
+            except RepertoireError:
+                continuing = False  # no state written yet that can be read: start it again
+        if not continuing and evolve_dir.exists():
+            shutil.rmtree(evolve_dir)
+        evolve_dir.mkdir(exist_ok=True)
+        report(r, "evolve", f"MAP-Elites from {len(teams)} teams and {len(seed_teams)} seeds, "
+                            f"{cfg.evolve_iterations:,} iterations")
+        summary = run_evolution(evolve_cfg, evolve_dir, seeds=list(teams) + seed_teams,
+                                seed_refs=team_labels + seed_labels,
+                                on_progress=evolve_progress or (lambda p: None),
+                                resume=continuing)
+        done(r, "evolve")
+        (evolve_dir / RUN_STATE_FILE).unlink(missing_ok=True)  # the round is complete
+        final = summary["final"]
+        report(r, "evolve", f"coverage {final['coverage']:.0f}%, max fitness "
+                            f"{final['max_fitness']:.3f}")
+    last = max((x for x, stage in finished if stage == "evolve"), default=None)
+    if last is None:
+        raise RepertoireError("the budget ended before the first round finished; raise "
+                              "--budget-minutes")
+    _finish(out, cfg, last, network, labels, initial)
+    state["stopped"] = stopped
+    state["elapsed_s"] = round(elapsed(), 3)
+    _write_state(out, state)
+    report(last, "done", f"{last + 1} rounds ({stopped}); repertoire in {out / REPERTOIRE_FILE}")
+    return dict(rounds=last + 1, stopped=stopped, repertoire=str(out / REPERTOIRE_FILE),
+                elapsed_s=state["elapsed_s"])
+
+
+def _finish(out: Path, cfg: GrowthConfig, last: int, network: NetworkConfig,
+            labels: list[str], initial: list[TeamParams]) -> None:
+    """The last round's repertoire and figures as the run's own, its config, and the
+    lineage of every elite."""
+    evolve_dir = round_dir(out, last) / "evolve"
+    for name in (REPERTOIRE_FILE, "metrics.csv", "heatmap.png", "curves.png"):
+        if (evolve_dir / name).is_file():
+            atomic_write_bytes(out / name, (evolve_dir / name).read_bytes())
+    run_config = json.loads((evolve_dir / CONFIG_FILE).read_text())
+    run_config["seed_policies"] = list(cfg.init_policies)
+    run_config["grow"] = {"rounds": last + 1, **cfg.to_dict()}
+    atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
+    write_lineage(out, last, network, labels, initial, cfg.evolve.scenario)
+
+
+def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str],
+                  initial: list[TeamParams], scenario: str) -> None:
+    """lineage.csv: per elite of the run's repertoire, its nearest origin (a starting team or
+    a seed of any round) by the Euclidean distance between all parameters, and for a seed
+    the team it was trained from and the cell it was aimed at."""
+    from qmix_rl.checkpoint import policy_files
+
+    origins, info = [], []
+    for team, label in zip(initial, labels):
+        origins.append(team)
+        info.append(dict(origin=label, origin_round="", start="", target_cell=""))
+    for r in range(last + 1):
+        seeds_dir = round_dir(out, r) / "seeds"
+        targets = _read_csv(round_dir(out, r) / TARGETS_FILE)
+        for i, path in enumerate(policy_files(seeds_dir)):
+            team, _ = load_seed_policies([str(path)], scenario, network)
+            origins.append(team[0])
+            info.append(dict(origin=f"round {r} seed {i}", origin_round=r,
+                             start=targets[i]["start"], target_cell=targets[i]["target_cell"]))
+    flat = np.stack([np.concatenate([np.ravel(x) for x in jax.tree.leaves(o)]) for o in origins])
+    rep = load_repertoire(out)
+    rows = []
+    for cell in sorted(int(c) for c in rep.cells()):
+        elite = np.concatenate([np.ravel(x) for x in jax.tree.leaves(rep.elite(cell))])
+        dist = np.linalg.norm(flat - elite[None], axis=1)
+        j = int(np.argmin(dist))
+        rows.append(dict(cell=cell, **info[j], parameter_distance=round(float(dist[j]), 4)))
+    atomic_write_csv(out / LINEAGE_FILE, ("cell", "origin", "origin_round", "start",
+                                          "target_cell", "parameter_distance"), rows)
+
+
+__all__ = ["GrowthConfig", "GrowthProgress", "PlacedTeam", "Target", "choose_targets",
+           "place_teams", "played_view", "run_growth", "read_growth_config", "round_dir",
+           "GROW_STATE_FILE", "LINEAGE_FILE"]

@@ -1,0 +1,185 @@
+"""Growth: targets and start teams picked from where the teams play, a tiny run that is
+interrupted in two stages and resumed to the same files, and unshaped placement."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import TINY_NET, tiny_config
+from qd_core.config import EmitterConfig, EvolveConfig, GrowthConfig
+from qd_core.growth import (
+    GROW_STATE_FILE, LINEAGE_FILE, PlacedTeam, choose_targets, neighbours, played_view,
+    round_dir, run_growth,
+)
+from qd_core.grid import grid_centroids
+from qd_core.scoring import fitness_from_stats
+from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
+from qmix_rl.config import SeedsConfig
+from qmix_rl.networks import TeamNetworks
+from qmix_rl.rollout import greedy_rollout
+
+
+def team(i, played, win, fitness=None, stored=-1, share=None, spread=None):
+    centre = np.asarray(grid_centroids())[played]
+    return PlacedTeam(i, f"t{i}", stored, played, win, win if fitness is None else fitness,
+                      float(centre[0] if share is None else share),
+                      float(centre[1] if spread is None else spread))
+
+
+def test_neighbours_stay_inside_the_grid_and_mark_diagonals():
+    assert sorted(neighbours(0)) == [(1, False), (10, False), (11, True)]
+    assert len(neighbours(55)) == 8 and sum(d for _, d in neighbours(55)) == 4
+
+
+def test_targets_are_cells_next_to_strong_ones_with_the_strongest_start():
+    placed = [
+        team(0, 42, 0.95),                 # strong
+        team(1, 43, 0.85),                 # strong, next to 42
+        team(2, 44, 0.50),                 # weak: a target, from 43
+        team(3, 42, 0.70, stored=52),      # plays in 42 too, weaker: not the start of anything
+        team(4, 99, 0.60),                 # weak and next to nothing strong
+    ]
+    assert played_view(placed)[42].team == 0
+    targets = choose_targets(placed, attempts={}, count=20, strong_win_rate=0.8,
+                             max_attempts=2, reach=1.0)
+    cells = [t.cell for t in targets]
+    # Every non-strong cell of the 8-neighbourhoods of 42 and 43, each once.
+    expected = {n for c in (42, 43) for n, _ in neighbours(c)} - {42, 43}
+    assert set(cells) == expected and len(cells) == len(expected)
+    by_cell = {t.cell: t for t in targets}
+    assert by_cell[44].start.team == 1  # its only strong neighbour
+    assert by_cell[32].start.team == 0  # next to both: the stronger start
+    assert by_cell[33].start.team == 0
+    # Along one axis before diagonals, then the stronger start, then the cell index.
+    axis = [c for c in cells if not dict(neighbours(by_cell[c].start.played_cell))[c]]
+    assert cells[:len(axis)] == axis
+    assert cells[:2] == [32, 41]  # from the 95 % team, in cell order
+    # reach 1 aims at the cell centre itself.
+    assert [by_cell[44].movement_share, by_cell[44].ally_spread] == pytest.approx(
+        np.asarray(grid_centroids())[44].tolist())
+
+
+def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
+    placed = [team(0, 42, 0.9, share=0.28, spread=0.40)]
+    attempts = {32: 2, 41: 1}
+    targets = choose_targets(placed, attempts, count=8, strong_win_rate=0.8, max_attempts=2,
+                             reach=3.0)
+    # 32 was tried twice already; untried cells first (along an axis, then diagonal), then
+    # the one tried once.
+    assert [t.cell for t in targets] == [43, 52, 31, 33, 51, 53, 41]
+    by_cell = {t.cell: t for t in targets}
+    assert by_cell[41].attempt == 2 and by_cell[43].attempt == 1
+    centre = np.asarray(grid_centroids())[43]
+    assert by_cell[43].movement_share == pytest.approx(0.28 + 3 * (centre[0] - 0.28))
+    assert by_cell[43].ally_spread == pytest.approx(0.40 + 3 * (centre[1] - 0.40))
+    # Clipped to the descriptor range.
+    edge = choose_targets([team(0, 99, 0.9)], {}, 8, 0.8, 2, reach=3.0)
+    assert all(0 <= t.movement_share <= 1 and 0 <= t.ally_spread <= 1 for t in edge)
+    assert choose_targets([team(0, 42, 0.5)], {}, 8, 0.8, 2, 3.0) == []  # nothing strong
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory, team_env):
+    path = tmp_path_factory.mktemp("growth_policy") / "tiny.safetensors"
+    nets = TeamNetworks(team_env.spec, TINY_NET)
+    save_policy(path, nets.init(jax.random.PRNGKey(0)), team_env.spec, TINY_NET, {})
+    return path
+
+
+def tiny_growth(policy) -> GrowthConfig:
+    # strong_win_rate 0: an untrained team counts as strong, so that targets exist.
+    return GrowthConfig(
+        init_policies=(str(policy),), rounds=2, seeds_per_round=2, placement_envs=8,
+        strong_win_rate=0.0, evolve_iterations=2,
+        seeds=SeedsConfig(train=tiny_config(num_envs=4, total_steps=4 * 32 * 2,
+                                            buffer_size=16, test_envs=8)),
+        evolve=EvolveConfig(num_envs=4, confirm_envs=4, random_init=0, checkpoint_every=1,
+                            chunk_iterations=1, network=TINY_NET,
+                            emitter=EmitterConfig(pg_offspring=0, ga_offspring=2)))
+
+
+@pytest.fixture(scope="module")
+def grown(tmp_path_factory, tiny_policy):
+    out = tmp_path_factory.mktemp("grown")
+    summary = run_growth(tiny_growth(tiny_policy), out)
+    return out, summary
+
+
+def _files(out):
+    """Every file a run leaves, but its state (which holds wall times) and the figures."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name not in (GROW_STATE_FILE, "curves.png", "metrics.csv")}
+
+
+def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
+    out, summary = grown
+    assert summary["rounds"] == 2 and summary["stopped"] == "rounds"
+    for name in ("repertoire.safetensors", "config.json", LINEAGE_FILE, "heatmap.png"):
+        assert (out / name).is_file(), name
+    from qd_core.repertoire import load_repertoire
+
+    rep = load_repertoire(out)
+    lineage = pd.read_csv(out / LINEAGE_FILE, keep_default_na=False)
+    assert sorted(lineage["cell"]) == sorted(int(c) for c in rep.cells())
+    origins = set(lineage["origin"])
+    assert origins <= {"round 0 seed 0", "round 0 seed 1", "round 1 seed 0", "round 1 seed 1"} \
+        | {str(p) for p in pd.read_csv(round_dir(out, 0) / "placement.csv")["label"]}
+    targets = pd.read_csv(round_dir(out, 1) / "targets.csv")
+    assert targets["start"].str.startswith("round 0 cell ").all()
+    seeds = pd.read_csv(round_dir(out, 1) / "seeds" / "seeds.csv")
+    ck = load_policy_checkpoint(round_dir(out, 1) / "seeds" / "seed_0.safetensors")
+    assert ck.extra["init_policy"] == targets["start"][0]  # trained from its start team
+    assert seeds["target_movement_share"].tolist() == pytest.approx(
+        targets["target_movement_share"].tolist())
+    # Round 1 places every elite of round 0's repertoire.
+    placed = pd.read_csv(round_dir(out, 1) / "placement.csv")
+    rep0 = load_repertoire(round_dir(out, 0) / "evolve")
+    assert sorted(placed["stored_cell"]) == sorted(int(c) for c in rep0.cells())
+
+
+def test_placement_scores_a_shaped_seed_unshaped(grown, team_env):
+    """The fitness placement gives a round-0 seed is eq 3.2 on the plain env, as an
+    independent rollout of the plain TeamEnv computes it on the same key."""
+    from qd_core.growth import PLACEMENT_STREAM, place_teams
+
+    out, _ = grown
+    ck = load_policy_checkpoint(round_dir(out, 0) / "seeds" / "seed_0.safetensors")
+    key = jax.random.fold_in(jax.random.PRNGKey(0), PLACEMENT_STREAM + 1)
+    (placed,) = place_teams([ck.params], ["s"], [-1], "2s3z", TINY_NET, 8, key)
+    nets = TeamNetworks(team_env.spec, TINY_NET)
+    stats = greedy_rollout(team_env, nets, ck.params, key, 8).stats
+    assert placed.fitness == pytest.approx(float(fitness_from_stats(stats, 5)), abs=1e-5)
+    assert placed.win_rate == pytest.approx(float(np.mean(stats.won)))
+
+
+def test_an_interrupted_growth_run_resumes_to_the_same_files(grown, tmp_path, tiny_policy):
+    """Stopped inside round 0's MAP-Elites (after a checkpoint) and again between round 1's
+    placement and shaping, each time resumed: every file as in the uninterrupted run."""
+    out, _ = grown
+    again = tmp_path / "again"
+    again.mkdir()
+
+    def stop_in_evolve(p):
+        if p.iteration == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_growth(tiny_growth(tiny_policy), again, evolve_progress=stop_in_evolve)
+    assert (round_dir(again, 0) / "evolve" / "run_state.safetensors").is_file()
+
+    def stop_before_shaping(p):
+        if p.round == 1 and p.stage == "shape":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_growth(None, again, resume=True, on_progress=stop_before_shaping)
+    assert not (round_dir(again, 1) / "seeds" / "seeds.csv").exists()
+    summary = run_growth(None, again, resume=True)
+    assert summary["rounds"] == 2
+    expected, got = _files(out), _files(again)
+    assert sorted(got) == sorted(expected)
+    for name in expected:
+        assert got[name] == expected[name], name
