@@ -19,6 +19,13 @@ the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
     uv run python bench/repertoire_quality.py --budget-s 240
     uv run python bench/repertoire_quality.py --budget-s 240 --seed-policy builtin:2s3z_seeds \
         --seed-policy builtin:2s3z
+
+`--grow` measures `qd grow` from the seed policies instead (its defaults, or
+`--seeds-per-round`, `--seed-steps`, `--iterations`), with `--budget-s` as its budget, and
+prints the same counts for the repertoire of every round it finished, at the run time that
+round ended (re-evaluated after the run, not charged):
+
+    uv run python bench/repertoire_quality.py --grow --budget-s 5400
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import argparse
 import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -35,7 +43,7 @@ from playstyle_eval.config import ReevaluationConfig
 from playstyle_eval.reevaluate import reevaluate
 from playstyle_eval.summary import summarize_repertoire
 from playstyle_eval.tags import TagThresholds
-from qd_core.config import PG_PARENTS, EmitterConfig, EvolveConfig
+from qd_core.config import PG_PARENTS, EmitterConfig, EvolveConfig, GrowthConfig
 from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.repertoire import Repertoire
 from qd_core.run import load_seed_policies
@@ -74,7 +82,13 @@ def main() -> None:
     ap.add_argument("--frontier-fitness", type=float, default=EmitterConfig().frontier_fitness)
     ap.add_argument("--buffer-episodes", type=int, default=EmitterConfig().buffer_episodes)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--grow", action="store_true", help="measure qd grow (see the docstring)")
+    ap.add_argument("--seeds-per-round", type=int, default=GrowthConfig().seeds_per_round)
+    ap.add_argument("--seed-steps", type=float, default=GrowthConfig().seeds.train.total_steps)
+    ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
     args = ap.parse_args()
+    if args.grow:
+        return measure_growth(args)
 
     start = time.perf_counter()
     paused = 0.0  # re-evaluation time, not charged to the approach
@@ -135,6 +149,38 @@ def main() -> None:
         qd = float(np.sum(rep.fitness[cells] + 1.0))
         print(f"{elapsed:.0f},{iteration},{coverage:.0f},{qd:.2f},{len(s.strong_cells)},"
               f"{len(s.columns)},{len(s.rows)},{len(s.tag_sets)}", flush=True)
+        print(f"  {s.line()}; cells {list(s.strong_cells)}", flush=True)
+
+
+def measure_growth(args) -> None:
+    import json
+
+    from qd_core.growth import GROW_STATE_FILE, round_dir, run_growth
+    from qd_core.repertoire import load_repertoire
+
+    cfg = GrowthConfig(init_policies=tuple(args.seed_policy or ["builtin:2s3z"]), rounds=10**6,
+                       budget_minutes=args.budget_s / 60, seed=args.seed).with_options(
+        seeds_per_round=args.seeds_per_round, evolve_iterations=args.iterations,
+        seed_steps=int(args.seed_steps))
+    out = tempfile.mkdtemp(prefix="bench-grow-")
+    print(f"qd grow from {list(cfg.init_policies)}: {cfg.seeds_per_round} seeds x "
+          f"{cfg.seeds.train.total_steps:,} steps and {cfg.evolve_iterations} iterations per "
+          f"round, budget {args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs; "
+          f"files in {out}", flush=True)
+    summary = run_growth(cfg, out, on_progress=lambda p: print(
+        f"  [{p.elapsed_s:.0f} s] round {p.round} {p.stage}: {p.message}", flush=True))
+    ended = json.loads((Path(out) / GROW_STATE_FILE).read_text())["round_ended_s"]
+    thresholds, reeval = TagThresholds(), ReevaluationConfig(num_envs=args.reeval_envs)
+    print("elapsed_s,round,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
+    for r in range(summary["rounds"]):
+        rep = load_repertoire(round_dir(out, r) / "evolve")
+        cells = [int(c) for c in rep.cells()]
+        s = summarize_repertoire(reevaluate(rep, cells, reeval, thresholds),
+                                 thresholds.min_episode_share)
+        qd = float(np.sum(rep.fitness[cells] + 1.0))
+        print(f"{ended[str(r)]:.0f},{r},{100 * len(cells) / rep.fitness.size:.0f},{qd:.2f},"
+              f"{len(s.strong_cells)},{len(s.columns)},{len(s.rows)},{len(s.tag_sets)}",
+              flush=True)
         print(f"  {s.line()}; cells {list(s.strong_cells)}", flush=True)
 
 

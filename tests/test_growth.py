@@ -138,6 +138,13 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     placed = pd.read_csv(round_dir(out, 1) / "placement.csv")
     rep0 = load_repertoire(round_dir(out, 0) / "evolve")
     assert sorted(placed["stored_cell"]) == sorted(int(c) for c in rep0.cells())
+    # The report shows every elite's lineage.
+    from playstyle_eval.report import build_report
+
+    page = build_report(out)
+    assert "Lineage" in page
+    for r in lineage.to_dict("records"):
+        assert f"<td>{r['origin']}</td>" in page
 
 
 def test_placement_scores_a_shaped_seed_unshaped(grown, team_env):

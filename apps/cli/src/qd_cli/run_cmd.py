@@ -1,12 +1,14 @@
-"""`qd run`: the whole job from a preset file, pretrain -> seeds -> evolve -> reevaluate ->
-league -> render -> report, each stage being the ordinary `qd` command with the preset's
-options.
+"""`qd run`: the whole job from a preset file, pretrain -> seeds -> evolve (or grow) ->
+reevaluate -> league -> render -> report, each stage being the ordinary `qd` command with the
+preset's options.
 
-A preset is a TOML file with one table per stage ([pretrain], [seeds], [evolve], [reevaluate],
-[league], [render]) whose keys are that command's long options (`total_steps = "5e5"` is
-`--total-steps 5e5`), plus an optional [tags] table of playstyle thresholds. A stage whose
-table is absent is skipped, except that re-evaluation, rendering and the report always run
-after an evolve. Bundled presets live in `qd_cli/presets/`; `--show-preset` prints one.
+A preset is a TOML file with one table per stage ([pretrain], [seeds], [evolve] or [grow],
+[reevaluate], [league], [render]) whose keys are that command's long options
+(`total_steps = "5e5"` is `--total-steps 5e5`), plus an optional [tags] table of playstyle
+thresholds. A stage whose table is absent is skipped, except that re-evaluation, rendering
+and the report always run after the repertoire is made. A [grow] run writes into evolve/,
+which then reads like an evolve run; its `init_policy = "pretrain"` stands for the
+pipeline's pretrained policy. Bundled presets live in `qd_cli/presets/`; `--show-preset` prints one.
 
 Layout of --out: preset.toml (the preset used), pretrain/, seeds/, evolve/ (with reevaluation.csv
 and gifs/), tags.toml when the preset sets tags, and report.html.
@@ -29,7 +31,7 @@ import typer
 from qd_cli.common import CliError, console, flags_given, prepare_out_dir
 
 PRESET_DIR = Path(__file__).parent / "presets"
-STAGES = ("pretrain", "seeds", "evolve", "reevaluate", "league", "render")
+STAGES = ("pretrain", "seeds", "evolve", "grow", "reevaluate", "league", "render")
 # Set by the pipeline itself: a preset giving them would fight over the run's layout.
 _MANAGED = {"out", "overwrite", "resume", "run_dir", "tags_config"}
 # In [evolve] seed_policy, these stand for this pipeline's pretrained policy and its seeds.
@@ -61,8 +63,9 @@ def load_preset(path: Path) -> dict[str, Any]:
     if unknown:
         raise CliError(f"preset {path}: unknown table(s) {', '.join(unknown)}; valid tables: "
                        f"{', '.join((*STAGES, 'tags'))}")
-    if "evolve" not in data:
-        raise CliError(f"preset {path} has no [evolve] table; the pipeline needs one")
+    if ("evolve" in data) == ("grow" in data):
+        raise CliError(f"preset {path} needs exactly one of an [evolve] and a [grow] table "
+                       f"(the stage that makes the repertoire)")
     return data
 
 
@@ -124,6 +127,13 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
         if (d / RUN_STATE_FILE).is_file():
             return ["--resume", str(d)], "resumes from its last checkpoint"
         return [*args, "--overwrite"], "starts over (it stopped before its first checkpoint)"
+    if stage == "grow":
+        from qd_core.growth import GROW_STATE_FILE
+
+        d = out / "evolve"
+        if (d / GROW_STATE_FILE).is_file():
+            return ["--resume", str(d)], "resumes after its last finished stage"
+        return [*args, "--overwrite"], "starts over (it stopped before it began)"
     if stage in ("reevaluate", "league", "render"):
         return [*args, "--overwrite"], "redone"
     return args, "redone"
@@ -181,7 +191,20 @@ def run(
             seeds_options["init_policy"] = str(pretrain_dir / "policy.safetensors")
         plan.append(("seeds", stage_args(group, "seeds", seeds_options, preset_path)
                      + ["--out", str(seeds_dir)]))
-    evolve = dict(data["evolve"])
+    if "grow" in data:
+        grow = dict(data["grow"])
+        starts = grow.get("init_policy", [])
+        starts = [starts] if isinstance(starts, str) else list(starts)
+        if PRETRAINED_SEED in starts and "pretrain" not in data:
+            raise CliError(f"preset {preset_path}: [grow] starts from {PRETRAINED_SEED!r} but "
+                           f"the preset has no [pretrain] table")
+        if starts:
+            grow["init_policy"] = [str(pretrain_dir / "policy.safetensors")
+                                   if s == PRETRAINED_SEED else s for s in starts]
+        # The growth run directory reads like an evolve one: the later stages take it.
+        plan.append(("grow", stage_args(group, "grow", grow, preset_path)
+                     + ["--out", str(evolve_dir)]))
+    evolve = dict(data.get("evolve", {}))
     seeds = evolve.get("seed_policy", [])
     seeds = [seeds] if isinstance(seeds, str) else list(seeds)
     if PRETRAINED_SEED in seeds and "pretrain" not in data:
@@ -193,8 +216,9 @@ def run(
     stand_for = {PRETRAINED_SEED: str(pretrain_dir / "policy.safetensors"),
                  SHAPED_SEEDS: str(seeds_dir)}
     evolve["seed_policy"] = [stand_for.get(s, s) for s in seeds]
-    plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
-                 + ["--out", str(evolve_dir)]))
+    if "evolve" in data:
+        plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
+                     + ["--out", str(evolve_dir)]))
     tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
     plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
         group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))

@@ -165,6 +165,33 @@ def _league(run_dir: Path) -> str:
     return "".join(out)
 
 
+def _lineage(run_dir: Path) -> str:
+    """Where each elite of a `qd grow` run came from (its lineage.csv), with its re-evaluated
+    win rate and the cell where it plays when the re-evaluation has them."""
+    from qd_core.growth import LINEAGE_FILE
+
+    with open(run_dir / LINEAGE_FILE, newline="") as f:
+        rows = list(csv.DictReader(f))
+    played = {}
+    if (run_dir / REEVALUATION_FILE).is_file():
+        table = read_reevaluation(run_dir / REEVALUATION_FILE)
+        played = {int(r["cell"]): r for r in table.to_dict("records")}
+    out = ["<p>Each elite's nearest origin in parameter space: a starting team, or a seed "
+           "that growth trained from <i>start</i> toward <i>aimed at</i>; Iso+LineDD "
+           "offspring stay within a small distance of their origin.</p><table><tr>"
+           "<th>cell</th><th>plays in</th><th>win rate</th><th>origin</th><th>start</th>"
+           "<th>aimed at</th><th>parameter distance</th></tr>"]
+    for r in rows:
+        seen = played.get(int(r["cell"]))
+        where = "" if seen is None else str(seen["played_cell"])
+        rate = "" if seen is None else f"{100 * float(seen['win_rate']):.0f}%"
+        out.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in (
+            r["cell"], where, rate, r["origin"], r["start"] or "-", r["target_cell"] or "-",
+            r["parameter_distance"])) + "</tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
 def _gifs(run_dir: Path, gif_dir: Path) -> str:
     gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
         if gif_dir.is_dir() else []
@@ -211,6 +238,10 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
     curves = seed_learning_curves(run_dir, seeds)
     parts += [f"<h3>{html.escape(ref)}</h3>{_image(p, ref)}" for ref, p in curves] or [
         "<p>No seed policy with a learning curve.</p>"]
+    from qd_core.growth import LINEAGE_FILE
+
+    if (run_dir / LINEAGE_FILE).is_file():
+        parts += ["<h2>Lineage: what growth made each elite from</h2>", _lineage(run_dir)]
     parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
               "<h2>League: the elites against each other</h2>", _league(run_dir),
               "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),

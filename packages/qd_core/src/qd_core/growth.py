@@ -363,6 +363,7 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
                                 seed_refs=team_labels + seed_labels,
                                 on_progress=evolve_progress or (lambda p: None),
                                 resume=continuing)
+        state.setdefault("round_ended_s", {})[str(r)] = round(elapsed(), 3)
         done(r, "evolve")
         (evolve_dir / RUN_STATE_FILE).unlink(missing_ok=True)  # the round is complete
         final = summary["final"]
