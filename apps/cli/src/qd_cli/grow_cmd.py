@@ -19,7 +19,8 @@ def grow(
                                      "`qd pretrain` / `qd seeds` directory); repeatable."),
     rounds: int = typer.Option(_D.rounds, help="Rounds of place -> target -> shape -> evolve."),
     budget_minutes: float = typer.Option(
-        _D.budget_minutes, help="No round starts after this much run time (0: no budget)."),
+        _D.budget_minutes, help="Run time in minutes: a round starts only if the longest "
+                                "round so far still fits (0: no budget, --rounds only)."),
     seeds_per_round: int = typer.Option(_D.seeds_per_round,
                                         help="Target cells (one shaped seed each) per round."),
     seed_steps: str = typer.Option(format_count(_D.seeds.train.total_steps),

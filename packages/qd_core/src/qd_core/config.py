@@ -191,10 +191,11 @@ class GrowthConfig:
 
     init_policies: tuple[str, ...] = ("builtin:2s3z",)
     rounds: int = 4
-    budget_minutes: float = 0.0  # > 0: no round starts after this much run time
-    seeds_per_round: int = 6
-    evolve_iterations: int = 100  # MAP-Elites iterations per round
-    reach: float = 3.0
+    # > 0: a round starts only if the longest round so far still fits in this run time
+    budget_minutes: float = 0.0
+    seeds_per_round: int = 4
+    evolve_iterations: int = 60  # MAP-Elites iterations per round
+    reach: float = 1.5
     max_attempts: int = 2
     placement_envs: int = 128
     strong_win_rate: float = 0.8

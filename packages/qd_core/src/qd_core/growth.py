@@ -236,6 +236,14 @@ def _read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _longest_round(state: dict) -> float:
+    """The run time of the longest finished round: a round starts only if one that long
+    still fits in the budget, so that a run ends near its budget rather than a round past
+    it."""
+    ends = sorted(state.get("round_ended_s", {}).values())
+    return max((b - a for a, b in zip([0.0, *ends], ends)), default=0.0)
+
+
 def starting_teams(refs: Sequence[str]):
     """The starting teams of `refs` (files, builtin:<name>, run directories), their network
     sizes, labels and scenario (the first team's; every other must share it). Raises
@@ -291,7 +299,7 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
         if (r, "evolve") in finished:
             continue
         if (r, "place") not in finished and cfg.budget_minutes and \
-                elapsed() >= 60 * cfg.budget_minutes:
+                elapsed() + _longest_round(state) > 60 * cfg.budget_minutes:
             stopped = "budget"
             break
         rdir.mkdir(parents=True, exist_ok=True)
