@@ -176,7 +176,7 @@ def main() -> None:
     packed = [f"{lv.lanes}x{lv.lane_steps} steps: {share:.0%}" for lv, share in zip(levels, usage)]
     print("minibatches packed at " + ", ".join([*packed, f"unpacked: {usage[-1]:.0%}"]))
     print(f"per iteration: {per_iteration:.2f} s  ->  {steps / per_iteration:,.0f} env steps/s "
-          f"({steps:,} env steps per iteration, SPEC's count)")
+          f"({steps:,} env steps per iteration, the thesis' count)")
     # GFLOP/s from an analytic count (XLA's cost analysis counts a loop body once): agent-net
     # matmuls over the steps of the shapes actually run, online forward + backward (3x) plus
     # the target's forward (1x); the mixer is negligible.

@@ -83,7 +83,7 @@ class EvolveConfig:
     loss: QmixLossConfig = field(default_factory=QmixLossConfig)
 
     def env_steps_per_iteration(self, max_steps: int) -> int:
-        # SPEC counts every scoring env as a full episode of max_steps steps.
+        # The thesis counts every scoring env as a full episode of max_steps steps.
         return self.emitter.batch_size * self.num_envs * max_steps
 
     def total_iterations(self, max_steps: int) -> int:

@@ -28,7 +28,7 @@ from qmix_rl.env import TeamEnv
 from qmix_rl.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 
-QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), SPEC "QD part"
+QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), as the thesis defines it
 # Per cell, the envs its elite's stored fitness was averaged over (kept when re-scoring).
 SCORED_ENVS = "scored_envs"
 METRIC_NAMES = ("coverage", "max_fitness", "qd_score")

@@ -1,4 +1,4 @@
-"""The thesis' 10 x 10 grid over [0, 1]^2 (SPEC "QD part").
+"""The thesis' 10 x 10 grid over [0, 1]^2 (docs/thesis.md).
 
 Cell index = col + 10 * row, col from the first descriptor (movement share), row from the
 second (ally spread): cell 0 bottom-left, 99 top-right. QDax's Euclidean centroids for a

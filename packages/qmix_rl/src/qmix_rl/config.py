@@ -19,7 +19,7 @@ def check_matmul_dtype(name: str) -> None:
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """Sizes of the shared agent GRU network and the QMIX mixer (SPEC "Agent and mixer")."""
+    """Sizes of the shared agent GRU network and the QMIX mixer (the thesis' agent and mixer, docs/thesis.md)."""
 
     hidden_size: int = 256
     mixer_embed_dim: int = 16

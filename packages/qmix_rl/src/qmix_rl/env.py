@@ -25,7 +25,7 @@ SCENARIOS: tuple[str, ...] = (
     "smacv2_20_units",
 )
 
-# The thesis' environment settings (SPEC "Environment"): enemy actions visible, walls kill,
+# The thesis' environment settings (docs/thesis.md): enemy actions visible, walls kill,
 # the heuristic enemy attacks the closest unit.
 ENV_KWARGS: dict[str, Any] = dict(
     see_enemy_actions=True, walls_cause_death=True, attack_mode="closest"
@@ -45,7 +45,7 @@ def check_scenario(name: str) -> str:
 
 
 def make_smax(scenario: str) -> HeuristicEnemySMAX:
-    """The SPEC's SMAX: the heuristic enemy on `scenario`, 32x32 map, at most 100 steps."""
+    """The thesis' SMAX: the heuristic enemy on `scenario`, 32x32 map, at most 100 steps."""
     check_scenario(scenario)
     return HeuristicEnemySMAX(scenario=map_name_to_scenario(scenario), **ENV_KWARGS)
 
