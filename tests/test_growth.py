@@ -190,3 +190,30 @@ def test_an_interrupted_growth_run_resumes_to_the_same_files(grown, tmp_path, ti
     assert sorted(got) == sorted(expected)
     for name in expected:
         assert got[name] == expected[name], name
+
+
+def test_grow_refuses_bad_input_before_it_writes(tmp_path):
+    from typer.testing import CliRunner
+
+    from qd_cli.main import app
+
+    out = tmp_path / "g"
+    for args, message in (
+        (["--rounds", "0"], "rounds must be >= 1"),
+        (["--reach", "0.5"], "reach must be >= 1"),
+        (["--seed-steps", "lots"], "--seed-steps must be a number"),
+        (["--init-policy", str(tmp_path / "nope.safetensors")], "does not exist"),
+    ):
+        result = CliRunner().invoke(app, ["grow", *args, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert message in result.output and "Traceback" not in result.output
+        assert not out.exists()
+    result = CliRunner().invoke(app, ["grow", "--resume", str(tmp_path)])
+    assert result.exit_code == 2 and "not a growth run directory" in result.output
+
+
+def test_the_budget_counts_the_longest_round_so_far():
+    from qd_core.growth import _longest_round
+
+    assert _longest_round({}) == 0.0  # the first round always starts
+    assert _longest_round({"round_ended_s": {"0": 600.0, "1": 1500.0, "2": 2000.0}}) == 900.0
