@@ -54,9 +54,10 @@ def test_reevaluate_all_covers_every_filled_cell_and_summarises(run_dir):
     table = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False)
     assert sorted(table["cell"]) == [5, 32, 77]  # every filled cell, whatever its fitness
     assert (run_dir / "winrate_heatmap.png").read_bytes()[:4] == b"\x89PNG"
-    strong = int((table["win_rate"] >= 0.8).sum())
-    assert f"{strong} strong cells (win rate >= 80%) of 3 re-evaluated" in " ".join(
-        result.output.split())
+    stored = int((table["win_rate"] >= 0.8).sum())
+    played = table[table["win_rate"] >= 0.8]["played_cell"].nunique()
+    assert (f"{played} strong cells (win rate >= 80%, each team in the cell where it plays; "
+            f"{stored} by stored cell) of 3 re-evaluated") in " ".join(result.output.split())
     both = invoke("reevaluate", run_dir, *REEVAL, "--all-cells", "--top", "2", "--overwrite")
     assert both.exit_code == 2 and "drop --top / --cells" in both.output
 
@@ -194,7 +195,8 @@ def test_run_pipeline_end_to_end(pipeline):
 
     assert sorted(table["cell"]) == sorted(load_repertoire(out / "evolve").cells())
     assert (table["episodes"] == 16).all()
-    assert "strong cells (win rate >= 80%)" in " ".join(result.output.split())
+    assert "strong cells (win rate >= 80%, each team in the cell where it plays;" in " ".join(
+        result.output.split())
     assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1
     league = pd.read_csv(out / "evolve" / "league.csv")
     assert len(league) == 9 and (league["episodes"] == 4).all()  # 2 elites + the heuristic
