@@ -195,13 +195,6 @@ def _write_state(out: Path, state: dict) -> None:
     atomic_write_text(Path(out) / GROW_STATE_FILE, json.dumps(state, indent=2) + "\n")
 
 
-def read_growth_config(out: Path) -> GrowthConfig:
-    try:
-        return GrowthConfig.from_dict(_read_state(out)["config"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise RepertoireError(f"{str(Path(out) / GROW_STATE_FILE)!r} is damaged: {e}") from None
-
-
 def _round_teams(out: Path, r: int, initial: list[TeamParams], initial_labels: list[str]):
     """The teams a round starts from: the starting teams in round 0, else the previous
     round's repertoire (labels "cell N of round r-1")."""
@@ -437,5 +430,5 @@ def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str
 
 
 __all__ = ["GrowthConfig", "GrowthProgress", "PlacedTeam", "Target", "choose_targets",
-           "place_teams", "played_view", "run_growth", "read_growth_config", "round_dir",
+           "place_teams", "played_view", "run_growth", "round_dir",
            "GROW_STATE_FILE", "LINEAGE_FILE"]
