@@ -17,7 +17,8 @@ from safetensors.numpy import load_file
 
 from conftest import TINY_NET
 from qd_core.config import EmitterConfig, EvolveConfig
-from qd_core.emitters import QmixPGEmitter, episodes_to_segments, ga_variation
+from qd_core.emitters import (QmixPGEmitter, episodes_to_segments, ga_variation,
+                              head_bias_mutation, make_emitter)
 from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution, stack_genotypes
 from qmix_rl.devices import make_mesh
 from qd_core.grid import GRID_SHAPE, cell_index
@@ -166,6 +167,46 @@ def test_iso_line_offspring_differ_by_the_expected_scale():
     assert 0.2 * cfg.line_sigma < np.abs(along).mean() < 3 * cfg.line_sigma
     same = ga_variation(cfg)(x1, x1, k3)  # identical parents: iso noise only
     assert np.allclose(np.asarray(same - x1).std(1), cfg.iso_sigma, rtol=0.05)
+
+
+def test_head_offspring_differ_from_an_elite_only_in_the_q_head_biases(tiny_nets):
+    from qdax.core.containers.mapelites_repertoire import MapElitesRepertoire
+
+    from qd_core.grid import grid_centroids
+    from qmix_rl.networks import Q_HEAD
+
+    parents = stack_genotypes([tiny_nets.init(jax.random.PRNGKey(i)) for i in range(3)])
+    repertoire = MapElitesRepertoire.init(
+        genotypes=parents, fitnesses=jnp.arange(3.0)[:, None],
+        descriptors=jnp.array([[0.05, 0.05], [0.55, 0.05], [0.05, 0.95]]),
+        centroids=grid_centroids(GRID_SHAPE))
+    cfg = EmitterConfig(pg_offspring=0, head_offspring=64, ga_offspring=0, head_sigma=0.2)
+    emitter = make_emitter(cfg, tiny_nets, None, None, make_mesh(), GRID_SHAPE)
+    children, _ = emitter.emit(repertoire, emitter.init(
+        jax.random.PRNGKey(0), repertoire, parents, None, None, None), jax.random.PRNGKey(5))
+    offsets = []
+    for i in range(cfg.head_offspring):
+        child = jax.tree.map(lambda x: x[i], children)
+        # The one parent that matches outside the head bias is the one it came from.
+        matches = []
+        for j in range(3):
+            parent = jax.tree.map(lambda x: x[j], parents)
+            same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), child, parent)
+            same.agent["params"][Q_HEAD]["bias"] = True
+            if all(jax.tree.leaves(same)):
+                matches.append(j)
+        assert len(matches) == 1, matches
+        parent_bias = parents.agent["params"][Q_HEAD]["bias"][matches[0]]
+        offsets.append(np.asarray(child.agent["params"][Q_HEAD]["bias"] - parent_bias))
+    offsets = np.stack(offsets)
+    assert np.all(offsets != 0)
+    assert abs(offsets.std() - cfg.head_sigma) < 0.15 * cfg.head_sigma
+    assert abs(offsets.mean()) < 0.1 * cfg.head_sigma
+    # The same key gives the same offspring; the mutation alone is that reproducible too.
+    again = head_bias_mutation(0.2)(parents, jax.random.PRNGKey(1))
+    twice = head_bias_mutation(0.2)(parents, jax.random.PRNGKey(1))
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(twice)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_iterations_are_deterministic_and_only_improve_cells(started, evolution):

@@ -11,8 +11,9 @@ import pytest
 from conftest import TINY_NET, tiny_config
 from qd_core.config import EmitterConfig, EvolveConfig, GrowthConfig
 from qd_core.growth import (
-    GROW_STATE_FILE, LINEAGE_FILE, PlacedTeam, choose_targets, neighbours, played_view,
-    round_dir, run_growth,
+    GROW_STATE_FILE, LINEAGE_FILE, PLACEMENT_COLUMNS, PLACEMENT_FILE, SEED_PLACEMENT_FILE,
+    PlacedTeam, _round_population, choose_targets, neighbours, played_view, round_dir,
+    run_growth,
 )
 from qd_core.grid import grid_centroids
 from qd_core.scoring import fitness_from_stats
@@ -81,6 +82,29 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     assert choose_targets([team(0, 42, 0.5)], {}, 8, 0.8, 2, 3.0) == []  # nothing strong
 
 
+def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
+    """A seed that plays better than the repertoire's team of its cell replaces it, a weaker
+    seed is dropped, and a seed in a cell of its own is kept: the population is the played
+    view of the teams and seeds placed on the same battles."""
+    from dataclasses import asdict, replace
+
+    from qmix_rl.fileio import atomic_write_csv
+
+    teams = [team(0, 42, 0.9, stored=42), team(1, 42, 0.6, stored=43), team(2, 32, 0.7)]
+    seeds = [team(0, 32, 0.95), team(1, 42, 0.5), team(2, 55, 0.3)]
+    labels = [f"t{i}" for i in range(3)] + [f"s{i}" for i in range(3)]
+    seeds = [replace(s, label=f"s{i}") for i, s in enumerate(seeds)]
+    atomic_write_csv(tmp_path / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(t) for t in teams])
+    atomic_write_csv(tmp_path / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
+                     [asdict(t) for t in seeds])
+    params = [f"params of {x}" for x in labels]
+    population, kept = _round_population(tmp_path, params, labels)
+    assert kept == ["t0", "s0", "s2"]
+    assert population == ["params of t0", "params of s0", "params of s2"]
+    with pytest.raises(Exception, match="other teams"):
+        _round_population(tmp_path, params[:5], labels[:5])
+
+
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory, team_env):
     path = tmp_path_factory.mktemp("growth_policy") / "tiny.safetensors"
@@ -138,6 +162,13 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     placed = pd.read_csv(round_dir(out, 1) / "placement.csv")
     rep0 = load_repertoire(round_dir(out, 0) / "evolve")
     assert sorted(placed["stored_cell"]) == sorted(int(c) for c in rep0.cells())
+    # Its MAP-Elites starts from one team per cell where the teams and seeds play.
+    import json
+
+    both = pd.concat([placed, pd.read_csv(round_dir(out, 1) / SEED_PLACEMENT_FILE)])
+    started = json.loads((round_dir(out, 1) / "evolve" / "config.json").read_text())
+    assert len(set(both["played_cell"])) == len(started["seed_policies"])
+    assert set(started["seed_policies"]) <= set(both["label"])
     # The report shows every elite's lineage.
     from playstyle_eval.report import build_report
 

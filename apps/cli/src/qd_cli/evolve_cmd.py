@@ -38,7 +38,8 @@ def evolve(
         _D.confirm_envs, help="Fresh envs an offspring that would take a cell is scored on "
                               "again before it is added, judged on the mean of both scores "
                               "(0: never, as the thesis)."),
-    batch_size: int = typer.Option(_E.batch_size, help="Offspring per iteration (PG + GA)."),
+    batch_size: int = typer.Option(
+        _E.batch_size, help="Offspring per iteration (PG + head + Iso+LineDD)."),
     pg_offspring: int = typer.Option(
         _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
     pg_parents: str = typer.Option(
@@ -57,6 +58,10 @@ def evolve(
     aim_spread_weight: float = typer.Option(
         _E.aim_spread_weight, help="Per-step weight of the ally-spread term for --pg-aim "
                                    "neighbours."),
+    head_offspring: int = typer.Option(
+        _E.head_offspring, help="Offspring that differ from their parent only in the Q-head "
+                                "biases (one per action), by --head-sigma noise."),
+    head_sigma: float = typer.Option(_E.head_sigma, help="Noise on the Q-head biases."),
     iso_sigma: float = typer.Option(_E.iso_sigma, help="Iso+LineDD isotropic noise."),
     line_sigma: float = typer.Option(_E.line_sigma, help="Iso+LineDD line noise."),
     seed_policy: List[str] = typer.Option(
@@ -130,11 +135,13 @@ def evolve(
                 cfg = replace(cfg, total_steps=steps)
             seed_refs = run_config.get("seed_policies", [])
         else:
-            if batch_size < pg_offspring:
+            if batch_size < pg_offspring + head_offspring:
                 raise CliError(f"--batch-size ({batch_size}) must be at least --pg-offspring "
-                               f"({pg_offspring}); the rest are Iso+LineDD offspring")
-            if pg_offspring < 0:
-                raise CliError(f"--pg-offspring cannot be negative, got {pg_offspring}")
+                               f"+ --head-offspring ({pg_offspring} + {head_offspring}); the "
+                               f"rest are Iso+LineDD offspring")
+            if pg_offspring < 0 or head_offspring < 0:
+                raise CliError(f"--pg-offspring and --head-offspring cannot be negative, got "
+                               f"{pg_offspring} and {head_offspring}")
             from qmix_rl.env import check_scenario
 
             check_scenario(scenario)
@@ -155,7 +162,9 @@ def evolve(
                 confirm_envs=confirm_envs,
                 chunk_iterations=chunk_iterations, network=network,
                 emitter=EmitterConfig(
-                    pg_offspring=pg_offspring, ga_offspring=batch_size - pg_offspring,
+                    pg_offspring=pg_offspring, head_offspring=head_offspring,
+                    ga_offspring=batch_size - pg_offspring - head_offspring,
+                    head_sigma=head_sigma,
                     gradient_steps=gradient_steps, minibatch_episodes=minibatch_episodes,
                     buffer_episodes=buffer_episodes, learning_rate=learning_rate,
                     iso_sigma=iso_sigma, line_sigma=line_sigma,
@@ -186,7 +195,8 @@ def evolve(
     console.print(
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
         f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
-        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG"
+        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG, "
+        f"{cfg.emitter.head_offspring} head"
         + (f" from the frontier of fitness {cfg.emitter.frontier_fitness:g}"
            if cfg.emitter.pg_parents == "frontier" else "")
         + (" aimed at weaker neighbouring cells" if cfg.emitter.pg_aim == "neighbours" else "")

@@ -28,6 +28,13 @@ class EmitterConfig:
     buffer_episodes: int = 4000  # 50 iterations of 5 offspring x 16 envs
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
+    # Offspring that differ from their parent only in the biases of the agent network's Q
+    # head, by head_sigma * N(0, I): one bias per action, so the mutation shifts which
+    # actions a team prefers (how often it moves rather than attacks, which way, whom it
+    # targets) while the rest of what it learnt stays. On builtin:2s3z, sigma 0.03 keeps
+    # 11 of 16 such offspring above 80 % over three neighbouring cells (docs/repertoire.md).
+    head_offspring: int = 0
+    head_sigma: float = 0.03
     # Which elites PG offspring are trained from: "uniform" over the filled cells (the
     # thesis) or "frontier", the cells at the edge of the region whose elites score at least
     # `frontier_fitness` (qd_core.selection). Teams that win 80-85 % of 512 re-evaluation
@@ -53,7 +60,7 @@ class EmitterConfig:
 
     @property
     def batch_size(self) -> int:
-        return self.pg_offspring + self.ga_offspring
+        return self.pg_offspring + self.head_offspring + self.ga_offspring
 
 
 @dataclass(frozen=True)
@@ -102,9 +109,10 @@ class EvolveConfig:
                             ("buffer_episodes", e.buffer_episodes)):
             if value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
-        if e.pg_offspring < 0 or e.ga_offspring < 0:
+        if min(e.pg_offspring, e.head_offspring, e.ga_offspring) < 0:
             raise ValueError(
-                f"offspring counts cannot be negative (pg {e.pg_offspring}, ga {e.ga_offspring})"
+                f"offspring counts cannot be negative (pg {e.pg_offspring}, head "
+                f"{e.head_offspring}, ga {e.ga_offspring})"
             )
         if self.rescore_every < 0 or self.rescore_envs <= 0:
             raise ValueError(
@@ -128,8 +136,9 @@ class EvolveConfig:
         check_matmul_dtype(e.train_matmul_dtype)
         if not all(0 < s < 1 for s in e.pack_shares):
             raise ValueError(f"pack_shares must lie in (0, 1), got {list(e.pack_shares)}")
-        if e.learning_rate <= 0 or e.iso_sigma < 0 or e.line_sigma < 0:
-            raise ValueError("learning_rate must be positive and the GA sigmas non-negative")
+        if e.learning_rate <= 0 or min(e.iso_sigma, e.line_sigma, e.head_sigma) < 0:
+            raise ValueError("learning_rate must be positive and the mutation sigmas "
+                             "non-negative")
         if e.pg_offspring and e.buffer_episodes < e.minibatch_episodes:
             raise ValueError(
                 f"buffer_episodes ({e.buffer_episodes}) must hold at least one minibatch "

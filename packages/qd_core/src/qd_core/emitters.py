@@ -31,7 +31,7 @@ from qd_core.selection import FrontierSelector
 from qmix_rl.config import QmixLossConfig
 from qmix_rl.devices import AXIS
 from qmix_rl.env import TeamEnv
-from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.networks import Q_HEAD, TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
 from qmix_rl.rollout import Record, Transitions, greedy_rollout
@@ -177,10 +177,27 @@ def ga_variation(cfg: EmitterConfig):
     return partial(isoline_variation, iso_sigma=cfg.iso_sigma, line_sigma=cfg.line_sigma)
 
 
+def head_bias_mutation(sigma: float):
+    """Offspring = parent with head_sigma * N(0, I) added to the agent network's Q-head
+    biases (one per action) and nothing else: the action preferences move, the learnt
+    features stay (EmitterConfig.head_offspring)."""
+
+    def mutate(genotypes: TeamParams, key) -> TeamParams:
+        params = genotypes.agent["params"]
+        head = params[Q_HEAD]
+        bias = head["bias"] + sigma * jax.random.normal(key, head["bias"].shape,
+                                                        head["bias"].dtype)
+        agent = {**genotypes.agent, "params": {**params, Q_HEAD: {**head, "bias": bias}}}
+        return genotypes._replace(agent=agent)
+
+    return mutate
+
+
 def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
                  example_segment: Segment, mesh: Mesh,
                  grid_shape: tuple[int, int]) -> Emitter:
-    """PG and Iso+LineDD offspring side by side through QDax's MultiEmitter."""
+    """PG, Q-head-bias and Iso+LineDD offspring side by side through QDax's MultiEmitter
+    (each kind only if it has offspring, so configs without head offspring run as before)."""
     ga = MixingEmitter(
         mutation_fn=lambda x, k: x,  # unused: every GA offspring is a variation (eq 3.6)
         variation_fn=ga_variation(cfg),
@@ -189,6 +206,13 @@ def make_emitter(cfg: EmitterConfig, nets: TeamNetworks, loss: QmixLossConfig,
     )
     emitters = ([QmixPGEmitter(cfg, nets, loss, example_segment, mesh, grid_shape)]
                 if cfg.pg_offspring else [])
+    if cfg.head_offspring:
+        emitters.append(MixingEmitter(
+            mutation_fn=head_bias_mutation(cfg.head_sigma),
+            variation_fn=lambda x1, x2, k: x1,  # unused: variation_percentage 0
+            variation_percentage=0.0,
+            batch_size=cfg.head_offspring,
+        ))
     if cfg.ga_offspring:
         emitters.append(ga)
     return MultiEmitter(tuple(emitters))

@@ -15,8 +15,12 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
    centre, with qmix_rl.shaping's bonus on both descriptors. Winning pulls a team back
    toward how it played, so the shaping target overshoots the cell: start + `reach` x
    (centre - start), clipped to [0, 1]. All seeds train at once, vmapped (`seeds/`);
-4. **evolve**: MAP-Elites (Iso+LineDD by default) from the repertoire's teams and the new
-   seeds, every one scored afresh with the unshaped fitness and descriptors (`evolve/`).
+4. **evolve**: the seeds play the placement's battles too (`seed_placement.csv`), and
+   MAP-Elites (Iso+LineDD by default) starts from one team per cell where they play, the
+   repertoire's and the seeds' together, the stronger kept: a seed then meets only the
+   strongest team of its own cell, not every elite whose few scoring battles happen to
+   land there. Every starting team is scored afresh with the unshaped fitness and
+   descriptors (`evolve/`).
 
 The last round's repertoire, metrics and figures are copied to the run directory, so
 `qd reevaluate`, `qd league`, `qd render` and `qd report` read a growth run as an evolve
@@ -60,6 +64,7 @@ from qmix_rl.rollout import greedy_rollout
 GROW_STATE_FILE = "grow_state.json"
 LINEAGE_FILE = "lineage.csv"
 PLACEMENT_FILE = "placement.csv"
+SEED_PLACEMENT_FILE = "seed_placement.csv"
 TARGETS_FILE = "targets.csv"
 # Placement keys are folded away from every other stream, so its battles are fresh.
 PLACEMENT_STREAM = 0x9A0
@@ -222,6 +227,22 @@ def _attempts(out: Path, r: int) -> dict[int, int]:
     return counts
 
 
+def _round_population(rdir: Path, teams: list[TeamParams], labels: list[str]):
+    """The teams a round's MAP-Elites starts from: of the round's teams and seeds (in that
+    order in `teams`), one per cell where they play on the placement's battles, the
+    stronger kept (`played_view`)."""
+    rows = _read_csv(rdir / PLACEMENT_FILE) + _read_csv(rdir / SEED_PLACEMENT_FILE)
+    placed = [PlacedTeam(i, row["label"], int(row["stored_cell"]), int(row["played_cell"]),
+                         float(row["win_rate"]), float(row["fitness"]),
+                         float(row["movement_share"]), float(row["ally_spread"]))
+              for i, row in enumerate(rows)]
+    if [p.label for p in placed] != list(labels):
+        raise RepertoireError(f"{rdir} holds placements of other teams than its round's; "
+                              f"start the growth run again with --overwrite")
+    keep = sorted(t.team for t in played_view(placed).values())
+    return [teams[i] for i in keep], [labels[i] for i in keep]
+
+
 def _read_csv(path: Path) -> list[dict]:
     import csv
 
@@ -347,6 +368,15 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
                 for x in seeds))
         seed_teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
         seed_labels = [f"round {r} seed {i}" for i in range(len(seed_teams))]
+        if not (rdir / SEED_PLACEMENT_FILE).is_file():
+            # The same key as the round's placement: the seeds play the teams' battles.
+            key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), PLACEMENT_STREAM + r)
+            placed_seeds = place_teams(seed_teams, seed_labels, [-1] * len(seed_teams),
+                                       scenario, network, cfg.placement_envs, key)
+            atomic_write_csv(rdir / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
+                             [asdict(p) for p in placed_seeds])
+        population, population_labels = _round_population(
+            rdir, list(teams) + seed_teams, team_labels + seed_labels)
         evolve_dir = rdir / "evolve"
         evolve_cfg = cfg.evolve_config(r, TeamEnv(scenario).spec.max_steps)
         continuing = (evolve_dir / RUN_STATE_FILE).is_file()
@@ -358,10 +388,12 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
         if not continuing and evolve_dir.exists():
             shutil.rmtree(evolve_dir)
         evolve_dir.mkdir(exist_ok=True)
-        report(r, "evolve", f"MAP-Elites from {len(teams)} teams and {len(seed_teams)} seeds, "
+        kept_seeds = sum(label in seed_labels for label in population_labels)
+        report(r, "evolve", f"MAP-Elites from {len(population)} teams, one per cell where "
+                            f"they play ({kept_seeds} of the {len(seed_teams)} seeds), "
                             f"{cfg.evolve_iterations:,} iterations")
-        summary = run_evolution(evolve_cfg, evolve_dir, seeds=list(teams) + seed_teams,
-                                seed_refs=team_labels + seed_labels,
+        summary = run_evolution(evolve_cfg, evolve_dir, seeds=population,
+                                seed_refs=population_labels,
                                 on_progress=evolve_progress or (lambda p: None),
                                 resume=continuing)
         state.setdefault("round_ended_s", {})[str(r)] = round(elapsed(), 3)

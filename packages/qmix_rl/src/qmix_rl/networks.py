@@ -16,6 +16,11 @@ from qmix_rl.gru import gru_layer
 from qmix_rl.precision import dense_dot_general, resolve_matmul_dtype
 
 
+# flax's automatic name of AgentQNetwork's last Dense layer, the Q head (one output per
+# action); fixed by the checkpoints, so written here once.
+Q_HEAD = "Dense_1"
+
+
 class GateInputs(nn.Module):
     """The params of the GRU's input-side projection, a Dense layer's (kernel (in, 3H) with
     r, z, n column blocks, bias (3H,)); gru_layer applies them, so that its backward pass
