@@ -186,11 +186,11 @@ def test_head_offspring_differ_from_an_elite_only_in_the_q_head_biases(tiny_nets
         jax.random.PRNGKey(0), repertoire, parents, None, None, None), jax.random.PRNGKey(5))
     offsets = []
     for i in range(cfg.head_offspring):
-        child = jax.tree.map(lambda x: x[i], children)
+        child = jax.tree.map(lambda x, i=i: x[i], children)
         # The one parent that matches outside the head bias is the one it came from.
         matches = []
         for j in range(3):
-            parent = jax.tree.map(lambda x: x[j], parents)
+            parent = jax.tree.map(lambda x, j=j: x[j], parents)
             same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), child, parent)
             same.agent["params"][Q_HEAD]["bias"] = True
             if all(jax.tree.leaves(same)):
