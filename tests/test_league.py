@@ -84,6 +84,15 @@ def test_a_strong_team_wins_on_both_sides(league_run):
     assert table.loc[("cell 77", "cell 32"), "losses"] >= 28
     assert "cell 32: " in output and "hardest counter" in output
     assert (out / "league.png").read_bytes()[:4] == b"\x89PNG"
+    # The bundled team beats both others on both sides: it rates highest, has no counter,
+    # and is the whole Nash mixture.
+    ratings = pd.read_csv(out / "ratings.csv")
+    assert set(ratings["team"]) == {"cell 32", "cell 77", "heuristic"}
+    assert ratings["team"].iloc[0] == "cell 32" and ratings["rating_low"].iloc[0] > 0
+    assert (ratings["rating_low"] < ratings["rating"]).all()
+    assert ratings["nash_weight"].sum() == pytest.approx(1.0, abs=1e-3)
+    assert "Nash support (the teams a designer needs, heaviest first): cell 32" in output
+    assert "hardest counter none" in output
 
 
 def test_the_report_shows_the_league(league_run):
@@ -91,6 +100,7 @@ def test_the_report_shows_the_league(league_run):
     assert invoke("report", out).exit_code == 0
     page = (out / "report.html").read_text()
     assert "League: the elites against each other" in page and "hardest counter" in page
+    assert "Nash support" in page and "Bradley-Terry" in page
     assert 'alt="league matrix"' in page
 
 
@@ -98,6 +108,12 @@ def test_league_refuses_to_overwrite_and_bad_selections(league_run, tmp_path):
     out, _ = league_run
     again = invoke("league", out, "--cells", "32,77", *LEAGUE)
     assert again.exit_code == 2 and "--overwrite" in again.output
+    (out / "league.csv").rename(tmp_path / "league.csv")  # a ratings.csv left alone
+    try:
+        again = invoke("league", out, "--cells", "32,77", *LEAGUE)
+        assert again.exit_code == 2 and "ratings.csv already exists" in again.output
+    finally:
+        (tmp_path / "league.csv").rename(out / "league.csv")
     one = invoke("league", out, "--cells", "32", "--overwrite", *LEAGUE)
     assert one.exit_code == 2 and "at least 2 elites" in one.output
     missing = invoke("league", tmp_path / "nope")

@@ -35,13 +35,19 @@ def league(
 ) -> None:
     """Every ordered pair of the chosen teams plays --num-envs battles, A as team 0 against B
     as team 1; writes RUN_DIR/league.csv (wins, losses, draws, win rate with its 95 %
-    interval) and RUN_DIR/league.png (the matchup matrix), shown by `qd report`.
+    interval), RUN_DIR/league.png (the matchup matrix) and RUN_DIR/ratings.csv (per team a
+    Bradley-Terry rating with its 95 % interval and its weight in the Nash mixture), shown
+    by `qd report`, and prints the Nash support and the rock-paper-scissors cycles.
 
     Example: qd league runs/demo/evolve --top 10 --include-heuristic
     """
     from playstyle_eval.league import (
         HEURISTIC, LEAGUE_FILE, LEAGUE_PNG, Participant, league_png, play_league, standings,
         write_league,
+    )
+    from playstyle_eval.ratings import (
+        CYCLE_SHARE, RATINGS_FILE, cycles, nash_support, pair_results, ratings_table,
+        write_ratings,
     )
     from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
     from qd_core.repertoire import RepertoireError
@@ -56,8 +62,9 @@ def league(
         raise CliError(str(e)) from None
     rep = load_run_repertoire(run_dir)
     out = Path(run_dir) / LEAGUE_FILE
-    if out.exists() and not overwrite:
-        raise CliError(f"{out} already exists; pass --overwrite to replace it")
+    for existing in (out, Path(run_dir) / "ratings.csv"):
+        if existing.exists() and not overwrite:
+            raise CliError(f"{existing} already exists; pass --overwrite to replace it")
     chosen = choose_cells(rep, threshold, top, cells)
     if len(chosen) < 2:
         raise CliError(f"a league needs at least 2 elites; the selection has {len(chosen)} "
@@ -99,7 +106,22 @@ def league(
     atomic_write_bytes(png, league_png(
         table, labels, f"League on {rep.spec.scenario}: {num_envs} battles per pair"))
     console.print(f"{pairs * num_envs:,} battles in {seconds:.1f} s; written to {out} and {png}")
+    ratings = ratings_table(table)
+    write_ratings(ratings, Path(run_dir) / RATINGS_FILE)
+    by_team = {r["team"]: r for r in ratings.to_dict("records")}
+    console.print(f"ratings (Bradley-Terry, Elo scale, 95 % interval) and the Nash mixture "
+                  f"written to {Path(run_dir) / RATINGS_FILE}")
     for s in standings(table):
-        console.print(f"  {s.name}: {100 * s.mean_win_rate:.0f}% over both sides; hardest "
-                      f"counter {s.hardest_counter} ({100 * s.counter_win_rate:.0f}%); beats "
-                      f"{', '.join(s.beats) or 'none'}")
+        r = by_team[s.name]
+        counter = ("none" if s.hardest_counter == "none"
+                   else f"{s.hardest_counter} ({100 * s.counter_win_rate:.0f}%)")
+        console.print(f"  {s.name}: rating {r['rating']:+.0f} ({r['rating_low']:+.0f} to "
+                      f"{r['rating_high']:+.0f}), Nash weight {r['nash_weight']:.2f}; "
+                      f"{100 * s.mean_win_rate:.0f}% over both sides; hardest counter "
+                      f"{counter}; beats {', '.join(s.beats) or 'none'}")
+    support = nash_support(ratings)
+    console.print(f"Nash support (the teams a designer needs, heaviest first): "
+                  f"{', '.join(support)}")
+    found = cycles(pair_results(table))
+    console.print(f"cycles (each edge >= {100 * CYCLE_SHARE:.0f}% over both sides): "
+                  + ("; ".join(" > ".join([*c, c[0]]) for c in found) or "none"))

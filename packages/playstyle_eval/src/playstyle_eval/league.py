@@ -199,7 +199,9 @@ def win_matrix(table: pd.DataFrame) -> tuple[list[str], np.ndarray]:
 class Standing:
     name: str
     mean_win_rate: float  # against every other participant, over both sides
-    hardest_counter: str  # the opponent it does worst against
+    # The opponent it does worst against, "none" when it beats every opponent (its closest
+    # contest is then no counter); counter_win_rate is its win share there either way.
+    hardest_counter: str
     counter_win_rate: float
     beats: tuple[str, ...]  # opponents it beats more often than they beat it
 
@@ -207,8 +209,9 @@ class Standing:
 def standings(table: pd.DataFrame) -> list[Standing]:
     """Per participant, best first, over both sides: against each opponent, its wins and
     losses as team 0 plus those as team 1 (the opponent's losses and wins as team 0). Its
-    hardest counter is the opponent with the worst wins - losses; it beats those where
-    wins > losses. `mean_win_rate` averages its win share over opponents."""
+    hardest counter is the opponent with the worst wins - losses ("none" if it beats them
+    all); it beats those where wins > losses. `mean_win_rate` averages its win share over
+    opponents."""
     names, _ = win_matrix(table)
     by_pair = {(r.row, r.column): r for r in table.itertuples()}
     out = []
@@ -223,10 +226,11 @@ def standings(table: pd.DataFrame) -> list[Standing]:
         if not scores:
             continue
         counter = min(scores, key=lambda b: (scores[b][0] - scores[b][1], b))
+        beats = tuple(b for b, s in scores.items() if s[0] > s[1])
         out.append(Standing(
             name=a, mean_win_rate=float(np.mean([s[2] for s in scores.values()])),
-            hardest_counter=counter, counter_win_rate=scores[counter][2],
-            beats=tuple(b for b, s in scores.items() if s[0] > s[1])))
+            hardest_counter="none" if len(beats) == len(scores) else counter,
+            counter_win_rate=scores[counter][2], beats=beats))
     return sorted(out, key=lambda s: -s.mean_win_rate)
 
 

@@ -142,8 +142,12 @@ def _repertoire_quality(run_dir: Path) -> str:
 
 
 def _league(run_dir: Path) -> str:
-    """The matchup matrix and, per participant, its hardest counter and what it beats."""
+    """The matchup matrix and, per participant, its rating, Nash weight, hardest counter and
+    what it beats; the Nash support and the cycles."""
     from playstyle_eval.league import LEAGUE_FILE, LEAGUE_PNG, read_league, standings
+    from playstyle_eval.ratings import (
+        CYCLE_SHARE, cycles, nash_support, pair_results, ratings_table,
+    )
 
     path = run_dir / LEAGUE_FILE
     if not path.is_file():
@@ -153,15 +157,32 @@ def _league(run_dir: Path) -> str:
     if (run_dir / LEAGUE_PNG).is_file():
         out.append(_image(run_dir / LEAGUE_PNG, "league matrix"))
     episodes = int(table["episodes"].iloc[0]) if len(table) else 0
+    ratings = {r["team"]: r for r in ratings_table(table).to_dict("records")}
     out.append(f"<p>Each pair played {episodes} battles per side on the same keys; a cell is "
-               "the row's win rate as team 0 against the column as team 1. Over both sides:"
-               "</p><table><tr><th>team</th><th>mean win rate</th><th>hardest counter "
+               "the row's win rate as team 0 against the column as team 1. Over both sides, "
+               "best rated first: the Bradley-Terry rating (Elo scale, relative to the "
+               "league's mean, with its 95 % interval) and the team's weight in the Nash "
+               "mixture of the meta-game:</p><table><tr><th>team</th><th>rating</th>"
+               "<th>Nash weight</th><th>mean win rate</th><th>hardest counter "
                "(its win rate there)</th><th>beats</th></tr>")
-    for s in standings(table):
-        out.append(f"<tr><td>{html.escape(s.name)}</td><td>{100 * s.mean_win_rate:.0f}%</td>"
-                   f"<td>{html.escape(s.hardest_counter)} ({100 * s.counter_win_rate:.0f}%)</td>"
+    for s in sorted(standings(table), key=lambda s: -ratings[s.name]["rating"]):
+        r = ratings[s.name]
+        counter = ("none" if s.hardest_counter == "none"
+                   else f"{s.hardest_counter} ({100 * s.counter_win_rate:.0f}%)")
+        out.append(f"<tr><td>{html.escape(s.name)}</td><td>{r['rating']:+.0f} "
+                   f"({r['rating_low']:+.0f} to {r['rating_high']:+.0f})</td>"
+                   f"<td>{r['nash_weight']:.2f}</td><td>{100 * s.mean_win_rate:.0f}%</td>"
+                   f"<td>{html.escape(counter)}</td>"
                    f"<td>{html.escape(', '.join(s.beats) or '-')}</td></tr>")
     out.append("</table>")
+    support = nash_support(ratings_table(table))
+    found = cycles(pair_results(table))
+    out.append(f"<p>Nash support (the teams no single team exploits on average, heaviest "
+               f"first): {html.escape(', '.join(support))}.</p>"
+               f"<p>Cycles A &gt; B &gt; C &gt; A, each edge at least "
+               f"{100 * CYCLE_SHARE:.0f} % over both sides: "
+               + (html.escape("; ".join(" > ".join([*c, c[0]]) for c in found)) or "none")
+               + ".</p>")
     return "".join(out)
 
 
