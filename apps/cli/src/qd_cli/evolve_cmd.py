@@ -260,15 +260,31 @@ def evolve(
 def export_elite(
     run_dir: Path = typer.Argument(..., help="An evolve run directory (or repertoire file)."),
     cell: Optional[int] = typer.Option(None, help="Grid cell (col + 10*row); default the best."),
-    out: Path = typer.Option(..., help="Policy checkpoint to write (.safetensors)."),
+    out: Path = typer.Option(..., help="File to write (.safetensors, or .onnx with "
+                                       "--format onnx)."),
+    format: str = typer.Option(
+        "safetensors", help="safetensors: a policy checkpoint for qmix_rl.load_policy and "
+                            "--seed-policy; onnx: one ONNX graph of a whole team step for "
+                            "game engines (docs/engines.md)."),
+    team: int = typer.Option(0, help="With --format onnx: the SMAX side the graph plays, 0 "
+                                     "(as trained) or 1 (the side adapter inside the graph)."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
 ) -> None:
-    """Write one elite as a policy checkpoint that qmix_rl.load_policy and --seed-policy read.
+    """Write one elite as a policy checkpoint that qmix_rl.load_policy and --seed-policy read,
+    or as an ONNX graph that a game engine runs.
 
     Example: qd export-elite runs/evo --cell 32 --out elite32.safetensors
+    Example: qd export-elite runs/evo --cell 32 --format onnx --team 1 --out team.onnx
     """
     from qd_core.repertoire import RepertoireError, export_elite as write_elite, load_repertoire
 
+    if format not in ("safetensors", "onnx"):
+        raise CliError(f"--format must be safetensors or onnx, got {format!r}")
+    if team not in (0, 1):
+        raise CliError(f"--team must be 0 or 1, got {team}")
+    if team and format != "onnx":
+        raise CliError("--team applies to --format onnx; a checkpoint plays either side "
+                       "through qmix_rl.load_policy(path, team=1)")
     if out.exists() and not overwrite:
         raise CliError(f"{out} already exists; pass --overwrite to replace it")
     try:
@@ -278,10 +294,33 @@ def export_elite(
             if not len(cells):
                 raise CliError(f"the repertoire in {run_dir} is empty")
             cell = int(cells[0])
-        path = write_elite(repertoire, cell, out)
+        if format == "onnx":
+            path = _export_onnx(repertoire, cell, team, out)
+        else:
+            path = write_elite(repertoire, cell, out)
     except RepertoireError as e:
         raise CliError(str(e)) from None
     except OSError as e:
         raise CliError(f"cannot write {out}: {e.strerror}") from None
     console.print(f"cell {cell} (fitness {repertoire.fitness[cell]:.3f}, descriptor "
                   f"{[round(float(x), 3) for x in repertoire.descriptor[cell]]}) written to {path}")
+
+
+def _export_onnx(repertoire, cell: int, team: int, out: Path) -> Path:
+    from qmix_rl.checkpoint import PolicyCheckpoint
+    from qmix_rl.onnx_export import OnnxUnavailable, export_onnx
+    from qmix_rl.policy import Policy
+    from qmix_rl.sides import SideError
+
+    ckpt = PolicyCheckpoint(repertoire.elite(cell), repertoire.spec, repertoire.network,
+                            repertoire.config, {}, "", None)
+    try:
+        policy = Policy(ckpt, team)
+    except SideError as e:
+        raise CliError(str(e)) from None
+    try:
+        return export_onnx(policy, out, dict(
+            cell=cell, fitness=f"{float(repertoire.fitness[cell]):.4f}",
+            source=str(repertoire.path)))
+    except OnnxUnavailable as e:
+        raise CliError(str(e)) from None

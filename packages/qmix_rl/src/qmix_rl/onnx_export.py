@@ -1,0 +1,83 @@
+"""A team as one ONNX graph, for game engines (Unity Sentis, Godot, Unreal's NNE, onnxruntime).
+
+The graph is one step of the whole team, greedy as `qmix_rl.Policy.act`:
+
+    inputs   obs     (num_agents, raw_obs_size) float32  each unit's SMAX observation, in unit
+                                                         order, zero-padded to the longest
+             avail   (num_agents, num_actions)  float32  1 where the action is available
+             hidden  (num_agents, hidden_size)  float32  the GRU state (zeros when a battle
+                                                         starts)
+    outputs  actions (num_agents,)              int32    the chosen actions
+             hidden_out (num_agents, hidden_size) float32 the GRU state for the next step
+
+Inside it appends the one-hot unit id that the shared network reads, runs Dense + ReLU ->
+GRU -> Q head, masks unavailable actions and takes the argmax. With `team=1` SMAX's side
+adapter (`qmix_rl.sides`) is inside the graph too: the graph reads and returns team 1's
+observations and actions as SMAX gives and takes them. The layout of an observation is in
+docs/engines.md. The graph's metadata records the scenario, the team and the sizes.
+
+Exported with jax2onnx (the `onnx` extra of qmix-rl).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax.numpy as jnp
+
+from qmix_rl.fileio import atomic_write_bytes
+
+INPUT_NAMES = ("obs", "avail", "hidden")
+OUTPUT_NAMES = ("actions", "hidden_out")
+
+
+class OnnxUnavailable(RuntimeError):
+    """jax2onnx is not installed."""
+
+
+def team_step(policy):
+    """(obs, avail, hidden) -> (actions int32, hidden_out): one greedy step of `policy`'s team
+    (a `qmix_rl.Policy`) on arrays, as the ONNX graph computes it."""
+
+    def step(obs, avail, hidden):
+        rows, mask = obs, avail > 0.5
+        if policy.team == 1:
+            rows, mask = policy._adapter.observation(rows), policy._adapter.avail(mask)
+        hidden, q = policy.nets.act_step(policy.params.agent, hidden[None],
+                                         policy.team_env.policy_obs(rows)[None], mask[None])
+        actions = jnp.argmax(q[0], axis=-1)
+        if policy.team == 1:
+            actions = policy._adapter.actions(actions)
+        return actions.astype(jnp.int32), hidden[0]
+
+    return step
+
+
+def onnx_model(policy, metadata: dict | None = None):
+    """The ONNX ModelProto of `policy`'s team step (module docstring); `metadata` adds
+    entries to the graph's metadata."""
+    try:
+        from jax2onnx import to_onnx
+    except ImportError:
+        raise OnnxUnavailable("ONNX export needs jax2onnx: install qmix-rl with its onnx extra "
+                              "(`pip install 'qmix-rl[onnx]'`; the qd CLI has it)") from None
+    spec, net = policy.checkpoint.spec, policy.checkpoint.network
+    n, raw = spec.num_agents, policy.team_env.raw_obs_size
+    model = to_onnx(team_step(policy), [(n, raw), (n, spec.num_actions), (n, net.hidden_size)],
+                    model_name=f"qmix_team_{spec.scenario}_team{policy.team}",
+                    input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+                    return_mode="proto")
+    meta = dict(scenario=spec.scenario, team=str(policy.team), num_agents=str(n),
+                raw_obs_size=str(raw), num_actions=str(spec.num_actions),
+                hidden_size=str(net.hidden_size),
+                agents=",".join(policy.agents), **(metadata or {}))
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, str(value)
+    return model
+
+
+def export_onnx(policy, path: str | Path, metadata: dict | None = None) -> Path:
+    """Write `policy`'s team step as an ONNX file, atomically."""
+    atomic_write_bytes(Path(path), onnx_model(policy, metadata).SerializeToString())
+    return Path(path)
