@@ -223,6 +223,53 @@ def test_an_interrupted_growth_run_resumes_to_the_same_files(grown, tmp_path, ti
         assert got[name] == expected[name], name
 
 
+def test_a_growth_run_killed_with_sigkill_resumes_to_the_same_files(grown, tmp_path,
+                                                                    tiny_policy):
+    """A real kill -9 of a growth process once round 0 has shaped its seeds (so inside its
+    MAP-Elites, or later), then `resume`: every file as in the uninterrupted run."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, _ = grown
+    again = tmp_path / "killed"
+    again.mkdir()
+    script = ("import json, sys\n"
+              "from qd_core.config import GrowthConfig\n"
+              "from qd_core.growth import run_growth\n"
+              "run_growth(GrowthConfig.from_dict(json.loads(sys.argv[1])), sys.argv[2])\n")
+    child = subprocess.Popen(
+        [sys.executable, "-c", script, json.dumps(tiny_growth(tiny_policy).to_dict()),
+         str(again)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    state_file = again / GROW_STATE_FILE
+    deadline = time.monotonic() + 600
+    try:
+        while time.monotonic() < deadline and child.poll() is None:
+            try:
+                finished = json.loads(state_file.read_text())["finished"]
+            except (OSError, ValueError):
+                finished = []
+            if [0, "shape"] in finished:
+                os.kill(child.pid, signal.SIGKILL)
+                break
+            time.sleep(0.02)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == -signal.SIGKILL, child.stderr.read().decode()[-2000:]
+    assert json.loads(state_file.read_text())["stopped"] is None  # it did not finish
+    summary = run_growth(None, again, resume=True)
+    assert summary["rounds"] == 2
+    expected, got = _files(out), _files(again)
+    assert sorted(got) == sorted(expected)
+    for name in expected:
+        assert got[name] == expected[name], name
+
+
 def test_grow_refuses_bad_input_before_it_writes(tmp_path):
     from typer.testing import CliRunner
 
