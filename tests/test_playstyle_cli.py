@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import re
 import shutil
@@ -109,10 +108,10 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     result = invoke("report", run_dir)
     assert result.exit_code == 0, result.output
     page = (run_dir / "report.html").read_text()
-    gifs = re.findall(r'src="data:image/gif;base64,([^"]+)"', page)
-    assert len(gifs) == 2
-    assert base64.b64decode(gifs[0]) == (run_dir / "gifs" / "cell_32.gif").read_bytes()
-    assert "<td>32</td>" in page and "No heat map yet" in page  # a synthetic run has none
+    # GIFs are the run's files, linked relative to the page.
+    gifs = re.findall(r'<figure><img src="([^"]+)"', page)
+    assert gifs == ["gifs/cell_32.gif", "gifs/cell_77.gif"]
+    assert '<td data-sort="32">32</td>' in page and "No heat map yet" in page  # a synthetic run has none
 
     (run_dir / "reevaluation.csv").write_bytes(b"\xff\xfe\x00garbage")
     result = invoke("report", run_dir)
@@ -204,7 +203,9 @@ def test_run_pipeline_end_to_end(pipeline):
     assert "hardest counter" in page
     # fitness and win-rate heat maps, curves, the seed's learning curve
     assert page.count("data:image/png;base64") >= 4
-    assert "data:image/gif;base64" in page
+    # The GIF is linked relative to the page (out/report.html -> out/evolve/gifs/).
+    gif = next((out / "evolve" / "gifs").glob("cell_*.gif"))
+    assert f'src="evolve/gifs/{gif.name}"' in page
     assert "focus_min_share = 0.6" in (out / "tags.toml").read_text()
     again = invoke("run", "--preset", preset, "--out", out)
     assert again.exit_code == 2 and "--overwrite" in again.output

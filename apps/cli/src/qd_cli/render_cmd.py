@@ -28,11 +28,34 @@ def _tags_by_cell(run_dir: Path) -> dict[int, str]:
     return {int(r["cell"]): str(r["tags"]) for r in table.to_dict("records")}
 
 
+def _strong_cells(run_dir: Path) -> list[int]:
+    """The stored cells of the teams that play in a strong cell, strongest first."""
+    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+    from playstyle_eval.summary import STRONG_WIN_RATE, played_repertoire
+    from qd_core.repertoire import RepertoireError
+
+    path = Path(run_dir) / REEVALUATION_FILE
+    if not path.is_file():
+        raise CliError(f"--strong needs the re-evaluation: run `qd reevaluate {run_dir} "
+                       f"--all-cells` first")
+    try:
+        played = played_repertoire(read_reevaluation(path))
+    except (RepertoireError, ValueError) as e:
+        raise CliError(f"cannot read {path}: {e}") from None
+    kept = played[played["win_rate"] >= STRONG_WIN_RATE].sort_values(
+        ["win_rate", "cell"], ascending=[False, True])
+    return [int(c) for c in kept["cell"]]
+
+
 def render(
     run_dir: Path = typer.Argument(..., help="An evolve run directory."),
     cells: Optional[str] = typer.Option(None, help="Cells to render, e.g. 22,32."),
     threshold: float = typer.Option(2.0, help="Else: every elite with fitness above this."),
     top: Optional[int] = typer.Option(None, help="Else: the K best elites."),
+    strong: bool = typer.Option(
+        False, help="Instead: the team of every strong cell where it plays (re-evaluated win "
+                    "rate >= 80 %, from `qd reevaluate`), so that the report can show each "
+                    "strong cell's GIF."),
     seed: int = typer.Option(0, help="PRNG seed of the episode (the same for every elite)."),
     out: Optional[Path] = typer.Option(None, help="GIF directory; default RUN_DIR/gifs."),
     fps: int = typer.Option(20, help="GIF frames per second (4 frames per env step)."),
@@ -57,7 +80,15 @@ def render(
     if fps < 1:
         raise CliError(f"--fps must be >= 1, got {fps}")
     rep = load_run_repertoire(run_dir)
-    chosen = choose_cells(rep, threshold, top, cells)
+    if strong:
+        if top is not None or cells is not None:
+            raise CliError("--strong renders every strong cell's team; drop --top / --cells")
+        chosen = _strong_cells(run_dir)
+        if not chosen:
+            console.print("no strong cell in the re-evaluation: no GIF to render")
+            return
+    else:
+        chosen = choose_cells(rep, threshold, top, cells)
     gif_dir = Path(out) if out is not None else Path(run_dir) / GIF_DIR
     existing = [gif_dir / f"cell_{c}.gif" for c in chosen if (gif_dir / f"cell_{c}.gif").exists()]
     if existing and not overwrite:

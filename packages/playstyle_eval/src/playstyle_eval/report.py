@@ -1,10 +1,13 @@
-"""The run report: one self-contained HTML page (images and GIFs inlined as data URIs), so it
-can be mailed or archived as a single file. It is what a designer opens first.
+"""The run report: one HTML page that works from file:// with no server and no network;
+figures are inlined, GIFs are the run's files, linked relative to the page. It is what a
+designer opens first.
 
 Sections: the run's final metrics, the strong cells (summary line and re-evaluated win-rate
-heat map), the fitness heat map, the metric curves, the learning curve of each seed policy
-that has one, the re-evaluation table with tags, the GIFs, and the config. A missing part
-says which command makes it instead of failing the page.
+heat map), the explorer (the grid where every filled cell can be clicked for its card, with
+filters: playstyle_eval.explorer), the fitness heat map, the metric curves, the learning
+curve of each seed policy that has one, the lineage of a growth run, the sortable elites
+table, the league with its ratings, the GIFs, and the config. A missing part says which
+command makes it instead of failing the page.
 """
 
 from __future__ import annotations
@@ -16,9 +19,12 @@ import json
 from pathlib import Path
 from typing import Optional
 
-from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation, win_rate_text
+from playstyle_eval.explorer import (
+    EXPLORER_STYLE, elites_table_html, explorer_html, explorer_script,
+)
+from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
-from playstyle_eval.tags import TAG_LABELS, TAG_NAMES, TagThresholds
+from playstyle_eval.tags import TagThresholds
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
 from qmix_rl.fileio import atomic_write_text
 
@@ -34,7 +40,7 @@ td.tags, th.tags { text-align: left; }
 .note { color: #a60; } .grid { display: flex; flex-wrap: wrap; gap: 1em; }
 figure { margin: 0; } figcaption { font-size: 0.85em; max-width: 480px; }
 img { max-width: 100%; }
-"""
+""" + EXPLORER_STYLE
 
 
 def _data_uri(path: Path, mime: str) -> str:
@@ -94,31 +100,15 @@ def _reevaluation_table(run_dir: Path) -> str:
     path = run_dir / REEVALUATION_FILE
     if not path.is_file():
         return _missing("re-evaluation", f"qd reevaluate {run_dir}")
-    table = read_reevaluation(path)
-    head = ("cell", "plays in", "movement share (stored)", "ally spread (stored)",
-            "stored fitness", "fitness", "win rate (95% CI)", "mean return", "allies alive",
-            "episodes")
-    out = ["<table><tr>", *(f"<th>{h}</th>" for h in head), '<th class="tags">tags</th>']
-    out += [f'<th title="{html.escape(TAG_LABELS[n])}">{html.escape(TAG_LABELS[n])}</th>'
-            for n in TAG_NAMES if f"tag_{n}" in table.columns]
-    out.append("</tr>")
-    for r in table.to_dict("records"):
-        cells = (
-            r["cell"], r["played_cell"],
-            f"{r['movement_share']:.2f} ({r['stored_movement_share']:.2f})",
-            f"{r['ally_spread']:.2f} ({r['stored_ally_spread']:.2f})",
-            f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
-            f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r.get("episodes", ""),
-        )
-        out.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells))
-        out.append(f'<td class="tags">{html.escape(str(r["tags"]) or "-")}</td>')
-        out += [f"<td>{100 * float(r[f'tag_{n}']):.0f}%</td>"
-                for n in TAG_NAMES if f"tag_{n}" in r]
-        out.append("</tr>")
-    out.append("</table><p>Tag columns: share of the re-evaluation episodes in which the rule "
-               "fired; an elite carries a tag when it fired often enough (see the tag "
-               "thresholds in the README).</p>")
-    return "".join(out)
+    return elites_table_html(read_reevaluation(path), TagThresholds().min_episode_share)
+
+
+def _explorer(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
+    path = run_dir / REEVALUATION_FILE
+    if not path.is_file():
+        return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
+    return explorer_html(run_dir, read_reevaluation(path), gif_dir, page_dir,
+                         TagThresholds().min_episode_share)
 
 
 def _repertoire_quality(run_dir: Path) -> str:
@@ -213,7 +203,14 @@ def _lineage(run_dir: Path) -> str:
     return "".join(out)
 
 
-def _gifs(run_dir: Path, gif_dir: Path) -> str:
+def _gif_src(gif: Path, page_dir: Optional[Path]) -> str:
+    """A GIF's address from the page: relative to it, so that the run directory can move."""
+    import os
+
+    return Path(os.path.relpath(gif, page_dir) if page_dir is not None else gif).as_posix()
+
+
+def _gifs(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
     gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
         if gif_dir.is_dir() else []
     if not gifs:
@@ -223,14 +220,18 @@ def _gifs(run_dir: Path, gif_dir: Path) -> str:
     if meta.is_file():
         captions = {e["file"]: e["caption"] for e in json.loads(meta.read_text())}
     figs = [
-        f"<figure>{_image(g, g.stem, 'image/gif')}<figcaption>"
+        f'<figure><img src="{html.escape(_gif_src(g, page_dir))}" alt="{g.stem}" '
+        f'loading="lazy"><figcaption>'
         f"{html.escape(captions.get(g.name, g.stem))}</figcaption></figure>"
         for g in gifs
     ]
     return '<div class="grid">' + "".join(figs) + "</div>"
 
 
-def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
+def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
+                 page_dir: Optional[Path] = None) -> str:
+    """The page's HTML; `page_dir` is where it will be written (GIF links are relative to
+    it; None: the GIFs' own paths)."""
     run_dir = Path(run_dir)
     gif_dir = Path(gif_dir) if gif_dir is not None else run_dir / GIF_DIR
     config = {}
@@ -247,6 +248,8 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
         _metrics_summary(run_dir),
         "<h2>Strong cells: the re-evaluated win rate where each team plays</h2>",
         _repertoire_quality(run_dir),
+        "<h2>Explore: click a cell to see its team</h2>",
+        _explorer(run_dir, gif_dir, page_dir),
         "<h2>Fitness over the grid</h2>",
         "<p>x: movement share, y: ally spread; cell index = column + 10 x row.</p>",
         _image(run_dir / "heatmap.png", "heat map") if (run_dir / "heatmap.png").is_file()
@@ -265,13 +268,15 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None) -> str:
         parts += ["<h2>Lineage: what growth made each elite from</h2>", _lineage(run_dir)]
     parts += ["<h2>Re-evaluated elites</h2>", _reevaluation_table(run_dir),
               "<h2>League: the elites against each other</h2>", _league(run_dir),
-              "<h2>One episode per elite (same PRNG key for all)</h2>", _gifs(run_dir, gif_dir),
+              "<h2>One episode per elite (same PRNG key for all)</h2>",
+              _gifs(run_dir, gif_dir, page_dir),
               "<h2>Config</h2>", f"<pre>{html.escape(json.dumps(config, indent=2))}</pre>",
+              explorer_script() if (run_dir / REEVALUATION_FILE).is_file() else "",
               "</body></html>"]
     return "\n".join(parts)
 
 
 def write_report(run_dir: Path, out: Optional[Path] = None) -> Path:
     out = Path(out) if out is not None else Path(run_dir) / REPORT_FILE
-    atomic_write_text(out, build_report(run_dir))
+    atomic_write_text(out, build_report(run_dir, page_dir=out.resolve().parent))
     return out
