@@ -11,14 +11,15 @@ import typer
 
 from qd_cli.common import CliError, console
 from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
-from playstyle_eval.config import LeagueConfig
+from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD, LeagueConfig
 
 _D = LeagueConfig()
 
 
 def league(
     run_dir: Path = typer.Argument(..., help="An evolve run directory."),
-    threshold: float = typer.Option(2.0, help="Every elite with fitness above this plays."),
+    threshold: float = typer.Option(
+        DEFAULT_FITNESS_THRESHOLD, help="Every elite with fitness above this plays."),
     top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
     cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
     policy: List[str] = typer.Option(

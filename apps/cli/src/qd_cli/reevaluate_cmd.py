@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from qd_cli.common import CliError, console
-from playstyle_eval.config import ReevaluationConfig
+from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD, ReevaluationConfig
 
 _D = ReevaluationConfig()
 
@@ -57,7 +57,8 @@ def choose_cells(rep, threshold: float, top: Optional[int], cells: Optional[str]
 
 def reevaluate(
     run_dir: Path = typer.Argument(..., help="An evolve run directory."),
-    threshold: float = typer.Option(2.0, help="Re-evaluate every elite with fitness above this."),
+    threshold: float = typer.Option(
+        DEFAULT_FITNESS_THRESHOLD, help="Re-evaluate every elite with fitness above this."),
     top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
     cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
     all_cells: bool = typer.Option(

@@ -11,6 +11,7 @@ import typer
 
 from qd_cli.common import CliError, console
 from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
+from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD
 
 
 def _tags_by_cell(run_dir: Path) -> dict[int, str]:
@@ -50,7 +51,8 @@ def _strong_cells(run_dir: Path) -> list[int]:
 def render(
     run_dir: Path = typer.Argument(..., help="An evolve run directory."),
     cells: Optional[str] = typer.Option(None, help="Cells to render, e.g. 22,32."),
-    threshold: float = typer.Option(2.0, help="Else: every elite with fitness above this."),
+    threshold: float = typer.Option(
+        DEFAULT_FITNESS_THRESHOLD, help="Else: every elite with fitness above this."),
     top: Optional[int] = typer.Option(None, help="Else: the K best elites."),
     strong: bool = typer.Option(
         False, help="Instead: the team of every strong cell where it plays (re-evaluated win "

@@ -14,6 +14,11 @@ def _check_counts(cfg, *names: str):
     return cfg
 
 
+# The stored fitness above which `qd reevaluate`, `qd league` and `qd render` choose an elite
+# when no other selection is given (teams that win 80-85 % of 512 battles store about 2.2).
+DEFAULT_FITNESS_THRESHOLD = 2.0
+
+
 @dataclass(frozen=True)
 class ReevaluationConfig:
     num_envs: int = 512

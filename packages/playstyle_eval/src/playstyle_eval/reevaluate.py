@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from playstyle_eval.config import ReevaluationConfig
+from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD, ReevaluationConfig
 from playstyle_eval.tags import (
     TAG_NAMES, TagThresholds, UnitTable, describe_tags, tag_episodes,
 )
@@ -42,11 +42,13 @@ REQUIRED_COLUMNS = ("cell", "played_cell", "stored_movement_share", "stored_ally
 REEVALUATION_STREAM = 0x5EE
 
 
+
 class NoEliteError(RepertoireError):
     """No elite passes the selection (threshold too high, empty repertoire)."""
 
 
-def select_elites(rep: Repertoire, threshold: Optional[float] = 2.0,
+def select_elites(rep: Repertoire,
+                  threshold: Optional[float] = DEFAULT_FITNESS_THRESHOLD,
                   top: Optional[int] = None, cells: Optional[Sequence[int]] = None,
                   all_cells: bool = False) -> list[int]:
     """Cells to re-evaluate, best first: every filled cell with `all_cells`, else explicit
