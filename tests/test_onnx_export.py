@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from qd_cli.main import app
 from qmix_rl import load_policy
-from qmix_rl.onnx_export import INPUT_NAMES, OUTPUT_NAMES, export_onnx
+from qmix_rl.onnx_export import INPUT_NAMES, OUTPUT_NAMES, export_onnx, team_step
 
 runner = CliRunner()
 
@@ -21,22 +21,26 @@ runner = CliRunner()
 def onnx_battle(session, policy, key, opponent):
     """One battle of `policy`'s side played by the ONNX graph, the other side by
     `opponent(keys, obs)`; every step the JAX policy is asked too. Returns the steps taken,
-    whether the actions always agreed, the largest hidden-state gap and who is alive."""
+    whether the actions always agreed, the largest gap in the hidden state or the Q-values
+    and who is alive."""
     env = policy.make_env()
     step = jax.jit(env.step_env)
     obs, state = env.reset(key)
     hidden_jax = policy.initial_hidden()
     hidden = np.zeros(np.shape(hidden_jax), np.float32)
     agree, gap = True, 0.0
+    step_jax = jax.jit(team_step(policy))
     for t in range(env.max_steps):
         avail = env.get_avail_actions(state)
         rows = np.stack([np.asarray(obs[a]) for a in policy.agents]).astype(np.float32)
         mask = np.stack([np.asarray(avail[a]) for a in policy.agents]).astype(np.float32)
-        actions, hidden = session.run(list(OUTPUT_NAMES),
-                                      dict(zip(INPUT_NAMES, (rows, mask, hidden))))
+        _, _, q_jax = step_jax(rows, mask, hidden)  # the same step, JAX, same inputs
+        actions, hidden, q = session.run(list(OUTPUT_NAMES),
+                                         dict(zip(INPUT_NAMES, (rows, mask, hidden))))
         expected, hidden_jax = policy.act(hidden_jax, obs, avail)
         agree &= [int(expected[a]) for a in policy.agents] == actions.tolist()
-        gap = max(gap, float(np.max(np.abs(hidden - np.asarray(hidden_jax)))))
+        gap = max(gap, float(np.max(np.abs(hidden - np.asarray(hidden_jax)))),
+                  float(np.max(np.abs(q - np.asarray(q_jax)))))
         for a, act in zip(policy.agents, actions):
             assert mask[policy.agents.index(a), act] == 1, (t, a, act)  # only available ones
         chosen = {a: jnp.int32(act) for a, act in zip(policy.agents, actions)}

@@ -9,6 +9,9 @@ The graph is one step of the whole team, greedy as `qmix_rl.Policy.act`:
                                                          starts)
     outputs  actions (num_agents,)              int32    the chosen actions
              hidden_out (num_agents, hidden_size) float32 the GRU state for the next step
+             q_values (num_agents, num_actions) float32  the Q-values the actions maximise,
+                                                         -1e10 where unavailable (in the
+                                                         team's own frame with team=1)
 
 Inside it appends the one-hot unit id that the shared network reads, runs Dense + ReLU ->
 GRU -> Q head, masks unavailable actions and takes the argmax. With `team=1` SMAX's side
@@ -28,7 +31,7 @@ import jax.numpy as jnp
 from qmix_rl.fileio import atomic_write_bytes
 
 INPUT_NAMES = ("obs", "avail", "hidden")
-OUTPUT_NAMES = ("actions", "hidden_out")
+OUTPUT_NAMES = ("actions", "hidden_out", "q_values")
 
 
 class OnnxUnavailable(RuntimeError):
@@ -36,8 +39,8 @@ class OnnxUnavailable(RuntimeError):
 
 
 def team_step(policy):
-    """(obs, avail, hidden) -> (actions int32, hidden_out): one greedy step of `policy`'s team
-    (a `qmix_rl.Policy`) on arrays, as the ONNX graph computes it."""
+    """(obs, avail, hidden) -> (actions int32, hidden_out, q_values): one greedy step of
+    `policy`'s team (a `qmix_rl.Policy`) on arrays, as the ONNX graph computes it."""
 
     def step(obs, avail, hidden):
         rows, mask = obs, avail > 0.5
@@ -48,7 +51,7 @@ def team_step(policy):
         actions = jnp.argmax(q[0], axis=-1)
         if policy.team == 1:
             actions = policy._adapter.actions(actions)
-        return actions.astype(jnp.int32), hidden[0]
+        return actions.astype(jnp.int32), hidden[0], q[0]
 
     return step
 

@@ -84,14 +84,16 @@ class SideAdapter:
         own = own.at[:, self._own_x].set(jnp.where(alive, 1.0 - own[:, self._own_x], 0.0))
         return jnp.concatenate([others.reshape(self.n, -1), own], axis=-1)
 
-    def _swap_directions(self, x: jax.Array) -> jax.Array:
-        east, west = x[..., EAST], x[..., WEST]
-        return x.at[..., EAST].set(west).at[..., WEST].set(east)
-
     def avail(self, avail: jax.Array) -> jax.Array:
         """(n, num_actions) team-1 availability -> team 0's frame (same action layout)."""
-        avail = self._swap_directions(avail)
-        return avail.at[..., self.moves:].set(avail[..., self.moves:][..., ::-1])
+        # One gather, east and west swapped and the attack slots reversed, rather than
+        # `.at[...].set(avail[..., ::-1])`: inside a larger jitted program (the ONNX team
+        # step's), XLA on CPU (jax 0.10.2) computed that in-place reversal from already
+        # overwritten slots and left an unavailable attack unmasked; eager JAX did not.
+        order = np.arange(avail.shape[-1])
+        order[EAST], order[WEST] = WEST, EAST
+        order[self.moves:] = order[self.moves:][::-1]
+        return avail[..., order]
 
     def actions(self, actions: jax.Array) -> jax.Array:
         """(n,) actions chosen in team 0's frame -> the team-1 actions that do the same."""
