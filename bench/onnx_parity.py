@@ -45,7 +45,7 @@ def compare(policy, steps: int, path: Path):
     from qmix_rl.onnx_export import INPUT_NAMES, OUTPUT_NAMES, export_onnx, team_step
 
     export_onnx(policy, path)
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    runtime = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     step_jax = jax.jit(team_step(policy))
     env = policy.make_env()
     step_env = jax.jit(env.step_env)
@@ -62,7 +62,7 @@ def compare(policy, steps: int, path: Path):
             mask = np.stack([np.asarray(avail[a]) for a in policy.agents]).astype(np.float32)
             a_jax, h_jax, q_jax = jax.device_get(step_jax(rows, mask, hidden))
             start = time.perf_counter()
-            actions, new_hidden, q = session.run(list(OUTPUT_NAMES),
+            actions, new_hidden, q = runtime.run(list(OUTPUT_NAMES),
                                                  dict(zip(INPUT_NAMES, (rows, mask, hidden))))
             ort_seconds += time.perf_counter() - start
             differ += int(not np.array_equal(actions, a_jax))
@@ -85,16 +85,14 @@ def main() -> None:
     parser.add_argument("run_dir", type=Path, help="a run whose three best elites are compared")
     parser.add_argument("--steps", type=int, default=1000)
     args = parser.parse_args()
-    from qd_core.repertoire import load_repertoire
+    from qd_core.repertoire import elite_checkpoint, load_repertoire
     from qmix_rl import load_policy
-    from qmix_rl.checkpoint import PolicyCheckpoint
     from qmix_rl.policy import Policy
 
     rep = load_repertoire(args.run_dir)
     teams = [("builtin:2s3z", lambda team: load_policy("builtin:2s3z", team))]
     for cell in rep.cells()[:3]:
-        ck = PolicyCheckpoint(rep.elite(int(cell)), rep.spec, rep.network, rep.config, {}, "",
-                              None)
+        ck = elite_checkpoint(rep, int(cell))
         teams.append((f"cell {int(cell)}", lambda team, ck=ck: Policy(ck, team)))
     print(f"{'team':<14} side  steps battles  action differs  max |dQ|   max |dh|   "
           f"onnxruntime us/step")

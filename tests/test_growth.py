@@ -138,6 +138,13 @@ def _files(out):
             if p.is_file() and p.name not in (GROW_STATE_FILE, "curves.png", "metrics.csv")}
 
 
+def _assert_same_files(expected_dir, got_dir):
+    expected, got = _files(expected_dir), _files(got_dir)
+    assert sorted(got) == sorted(expected)
+    for name in expected:
+        assert got[name] == expected[name], name
+
+
 def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     out, summary = grown
     assert summary["rounds"] == 2 and summary["stopped"] == "rounds"
@@ -181,11 +188,11 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
 def test_placement_scores_a_shaped_seed_unshaped(grown, team_env):
     """The fitness placement gives a round-0 seed is eq 3.2 on the plain env, as an
     independent rollout of the plain TeamEnv computes it on the same key."""
-    from qd_core.growth import PLACEMENT_STREAM, place_teams
+    from qd_core.growth import place_teams, placement_key
 
     out, _ = grown
     ck = load_policy_checkpoint(round_dir(out, 0) / "seeds" / "seed_0.safetensors")
-    key = jax.random.fold_in(jax.random.PRNGKey(0), PLACEMENT_STREAM + 1)
+    key = placement_key(0, 1)
     (placed,) = place_teams([ck.params], ["s"], [-1], "2s3z", TINY_NET, 8, key)
     nets = TeamNetworks(team_env.spec, TINY_NET)
     stats = greedy_rollout(team_env, nets, ck.params, key, 8).stats
@@ -217,10 +224,7 @@ def test_an_interrupted_growth_run_resumes_to_the_same_files(grown, tmp_path, ti
     assert not (round_dir(again, 1) / "seeds" / "seeds.csv").exists()
     summary = run_growth(None, again, resume=True)
     assert summary["rounds"] == 2
-    expected, got = _files(out), _files(again)
-    assert sorted(got) == sorted(expected)
-    for name in expected:
-        assert got[name] == expected[name], name
+    _assert_same_files(out, again)
 
 
 def test_a_growth_run_killed_with_sigkill_resumes_to_the_same_files(grown, tmp_path,
@@ -264,10 +268,7 @@ def test_a_growth_run_killed_with_sigkill_resumes_to_the_same_files(grown, tmp_p
     assert json.loads(state_file.read_text())["stopped"] is None  # it did not finish
     summary = run_growth(None, again, resume=True)
     assert summary["rounds"] == 2
-    expected, got = _files(out), _files(again)
-    assert sorted(got) == sorted(expected)
-    for name in expected:
-        assert got[name] == expected[name], name
+    _assert_same_files(out, again)
 
 
 def test_grow_refuses_bad_input_before_it_writes(tmp_path):

@@ -18,7 +18,7 @@ from qmix_rl.onnx_export import INPUT_NAMES, OUTPUT_NAMES, export_onnx, team_ste
 runner = CliRunner()
 
 
-def onnx_battle(session, policy, key, opponent):
+def onnx_battle(runtime, policy, key, opponent):
     """One battle of `policy`'s side played by the ONNX graph, the other side by
     `opponent(keys, obs)`; every step the JAX policy is asked too. Returns the steps taken,
     whether the actions always agreed, the largest gap in the hidden state or the Q-values
@@ -35,7 +35,7 @@ def onnx_battle(session, policy, key, opponent):
         rows = np.stack([np.asarray(obs[a]) for a in policy.agents]).astype(np.float32)
         mask = np.stack([np.asarray(avail[a]) for a in policy.agents]).astype(np.float32)
         _, _, q_jax = step_jax(rows, mask, hidden)  # the same step, JAX, same inputs
-        actions, hidden, q = session.run(list(OUTPUT_NAMES),
+        actions, hidden, q = runtime.run(list(OUTPUT_NAMES),
                                          dict(zip(INPUT_NAMES, (rows, mask, hidden))))
         expected, hidden_jax = policy.act(hidden_jax, obs, avail)
         agree &= [int(expected[a]) for a in policy.agents] == actions.tolist()
@@ -74,19 +74,19 @@ def heuristic_team(env, team: int):
 @pytest.mark.parametrize("team", [0, 1])
 def test_the_onnx_team_plays_a_battle_as_the_jax_policy_does(team, tmp_path):
     policy = load_policy("builtin:2s3z", team=team)
-    path = export_onnx(policy, tmp_path / "team.onnx", {"cell": 42})
+    path = export_onnx(policy, tmp_path / "team.onnx")
     model = onnx.load(path)
     onnx.checker.check_model(model)
     meta = {p.key: p.value for p in model.metadata_props}
-    assert meta["team"] == str(team) and meta["scenario"] == "2s3z" and meta["cell"] == "42"
+    assert meta["team"] == str(team) and meta["scenario"] == "2s3z"
     assert [i.name for i in model.graph.input] == list(INPUT_NAMES)
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    runtime = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     env = policy.make_env()
     # Team 0's enemies are HeuristicEnemySMAX's own; team 1 meets the heuristic as team 0.
     opponent = (lambda key, obs, state: {}) if team == 0 else heuristic_team(env, 0)
     wins = 0
     for seed in range(3):
-        steps, agree, gap, alive = onnx_battle(session, policy, jax.random.PRNGKey(seed),
+        steps, agree, gap, alive = onnx_battle(runtime, policy, jax.random.PRNGKey(seed),
                                                opponent)
         assert agree, f"battle {seed}: the ONNX graph chose other actions than the policy"
         assert gap < 1e-4, gap

@@ -16,7 +16,7 @@ from qd_cli.main import app
 
 runner = CliRunner()
 # The sizes of tests/test_playstyle_cli.py and tests/test_league.py: their compiled programs
-# are shared through the session's compilation cache.
+# are shared through the test run's compilation cache.
 REEVAL = ["--num-envs", "32", "--elite-batch", "2"]
 LEAGUE = ["--num-envs", "32", "--pair-batch", "9"]
 

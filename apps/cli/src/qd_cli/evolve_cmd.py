@@ -307,20 +307,12 @@ def export_elite(
 
 
 def _export_onnx(repertoire, cell: int, team: int, out: Path) -> Path:
-    from qmix_rl.checkpoint import PolicyCheckpoint
+    from qd_core.repertoire import elite_checkpoint
     from qmix_rl.onnx_export import OnnxUnavailable, export_onnx
     from qmix_rl.policy import Policy
     from qmix_rl.sides import SideError
 
-    ckpt = PolicyCheckpoint(repertoire.elite(cell), repertoire.spec, repertoire.network,
-                            repertoire.config, {}, "", None)
     try:
-        policy = Policy(ckpt, team)
-    except SideError as e:
-        raise CliError(str(e)) from None
-    try:
-        return export_onnx(policy, out, dict(
-            cell=cell, fitness=f"{float(repertoire.fitness[cell]):.4f}",
-            source=str(repertoire.path)))
-    except OnnxUnavailable as e:
+        return export_onnx(Policy(elite_checkpoint(repertoire, cell), team), out)
+    except (SideError, OnnxUnavailable) as e:
         raise CliError(str(e)) from None

@@ -43,12 +43,12 @@ def league(
     Example: qd league runs/demo/evolve --top 10 --include-heuristic
     """
     from playstyle_eval.league import (
-        HEURISTIC, LEAGUE_FILE, LEAGUE_PNG, Participant, league_png, play_league, standings,
-        write_league,
+        HEURISTIC, LEAGUE_FILE, LEAGUE_PNG, Participant, counter_text, league_png, play_league,
+        standings, write_league,
     )
     from playstyle_eval.ratings import (
-        CYCLE_SHARE, RATINGS_FILE, cycles, nash_support, pair_results, ratings_table,
-        write_ratings,
+        CYCLE_SHARE, RATINGS_FILE, cycles, cycles_text, nash_support, pair_results,
+        rating_text, ratings_table, write_ratings,
     )
     from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
     from qd_core.repertoire import RepertoireError
@@ -63,7 +63,7 @@ def league(
         raise CliError(str(e)) from None
     rep = load_run_repertoire(run_dir)
     out = Path(run_dir) / LEAGUE_FILE
-    for existing in (out, Path(run_dir) / "ratings.csv"):
+    for existing in (out, Path(run_dir) / RATINGS_FILE):
         if existing.exists() and not overwrite:
             raise CliError(f"{existing} already exists; pass --overwrite to replace it")
     chosen = choose_cells(rep, threshold, top, cells)
@@ -114,15 +114,11 @@ def league(
                   f"written to {Path(run_dir) / RATINGS_FILE}")
     for s in standings(table):
         r = by_team[s.name]
-        counter = ("none" if s.hardest_counter == "none"
-                   else f"{s.hardest_counter} ({100 * s.counter_win_rate:.0f}%)")
-        console.print(f"  {s.name}: rating {r['rating']:+.0f} ({r['rating_low']:+.0f} to "
-                      f"{r['rating_high']:+.0f}), Nash weight {r['nash_weight']:.2f}; "
-                      f"{100 * s.mean_win_rate:.0f}% over both sides; hardest counter "
-                      f"{counter}; beats {', '.join(s.beats) or 'none'}")
-    support = nash_support(ratings)
+        console.print(f"  {s.name}: rating {rating_text(r)}, Nash weight "
+                      f"{r['nash_weight']:.2f}; {100 * s.mean_win_rate:.0f}% over both "
+                      f"sides; hardest counter {counter_text(s)}; beats "
+                      f"{', '.join(s.beats) or 'none'}")
     console.print(f"Nash support (the teams a designer needs, heaviest first): "
-                  f"{', '.join(support)}")
-    found = cycles(pair_results(table))
+                  f"{', '.join(nash_support(ratings))}")
     console.print(f"cycles (each edge >= {100 * CYCLE_SHARE:.0f}% over both sides): "
-                  + ("; ".join(" > ".join([*c, c[0]]) for c in found) or "none"))
+                  f"{cycles_text(cycles(pair_results(table)))}")

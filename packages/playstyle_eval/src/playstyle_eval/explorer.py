@@ -21,7 +21,7 @@ from typing import Optional
 import pandas as pd
 
 from playstyle_eval.reevaluate import win_rate_text
-from playstyle_eval.summary import STRONG_WIN_RATE, played_repertoire
+from playstyle_eval.summary import played_repertoire
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
 
 GRID_ROWS = GRID_COLS = 10
@@ -152,31 +152,32 @@ def _lineage_by_cell(run_dir: Path) -> dict[int, str]:
 
 
 def _league_by_name(run_dir: Path) -> dict[str, dict]:
-    from playstyle_eval.league import LEAGUE_FILE, read_league, standings
-    from playstyle_eval.ratings import ratings_table
+    """Per league participant: whom it beats and loses to over both sides (more wins than
+    losses, or fewer), and its rating."""
+    from playstyle_eval.league import LEAGUE_FILE, read_league
+    from playstyle_eval.ratings import pair_results, rating_text, ratings_table
 
     path = run_dir / LEAGUE_FILE
     if not path.is_file():
         return {}
     table = read_league(path)
+    results = pair_results(table)
     ratings = {r["team"]: r for r in ratings_table(table).to_dict("records")}
     out = {}
-    for s in standings(table):
-        opponents = [n for n in dict.fromkeys(table["row"]) if n != s.name]
-        r = ratings.get(s.name)
-        out[s.name] = dict(
-            beats=list(s.beats),
-            loses_to=[n for n in opponents if n not in s.beats and _loses(table, s.name, n)],
-            rating=(f"{r['rating']:+.0f} ({r['rating_low']:+.0f} to {r['rating_high']:+.0f})"
-                    if r else ""))
+    for i, name in enumerate(results.names):
+        others = [j for j in range(len(results.names)) if j != i]
+        out[name] = dict(
+            beats=[results.names[j] for j in others if results.wins[i, j] > results.wins[j, i]],
+            loses_to=[results.names[j] for j in others
+                      if results.wins[i, j] < results.wins[j, i]],
+            rating=rating_text(ratings[name]))
     return out
 
 
-def _loses(table: pd.DataFrame, a: str, b: str) -> bool:
-    """Over both sides, a has fewer wins than losses against b."""
-    ab = table[(table["row"] == a) & (table["column"] == b)].iloc[0]
-    ba = table[(table["row"] == b) & (table["column"] == a)].iloc[0]
-    return ab["wins"] + ba["losses"] < ab["losses"] + ba["wins"]
+def gif_src(gif: Path, page_dir: Optional[Path]) -> str:
+    """A GIF's address from the page: relative to it, so that the run directory and the page
+    can move together."""
+    return Path(os.path.relpath(gif, page_dir) if page_dir is not None else gif).as_posix()
 
 
 def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
@@ -188,10 +189,7 @@ def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
     for r in played_repertoire(table).to_dict("records"):
         cell = int(r["cell"])
         gif = gif_dir / f"cell_{cell}.gif"
-        src = None
-        if gif.is_file():
-            src = (os.path.relpath(gif, page_dir) if page_dir is not None else str(gif))
-            src = Path(src).as_posix()
+        src = gif_src(gif, page_dir) if gif.is_file() else None
         shares = [dict(name=n, label=TAG_LABELS[n], share=round(100 * float(r[f"tag_{n}"])),
                        tagged=float(r[f"tag_{n}"]) >= min_episode_share)
                   for n in TAG_NAMES if f"tag_{n}" in r]
@@ -210,7 +208,7 @@ def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
                            f"--out cell_{cell}.safetensors",
             export_onnx_command=f"qd export-elite {run_dir} --cell {cell} --format onnx "
                                 f"--team 1 --out cell_{cell}.onnx"))
-    return dict(cells=cells, strong_win_rate=STRONG_WIN_RATE)
+    return dict(cells=cells)
 
 
 def explorer_html(run_dir: Path, table: pd.DataFrame, gif_dir: Path,

@@ -206,6 +206,13 @@ class Standing:
     beats: tuple[str, ...]  # opponents it beats more often than they beat it
 
 
+def counter_text(s: Standing) -> str:
+    """'cell 34 (51%)', or 'none' for a team that beats every opponent."""
+    if s.hardest_counter == "none":
+        return "none"
+    return f"{s.hardest_counter} ({100 * s.counter_win_rate:.0f}%)"
+
+
 def standings(table: pd.DataFrame) -> list[Standing]:
     """Per participant, best first, over both sides: against each opponent, its wins and
     losses as team 0 plus those as team 1 (the opponent's losses and wins as team 0). Its

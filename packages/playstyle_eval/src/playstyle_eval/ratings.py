@@ -177,6 +177,15 @@ def ratings_table(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(RATINGS_COLUMNS))
 
 
+def rating_text(row: dict) -> str:
+    """'+278 (+260 to +297)': a ratings row's rating with its interval."""
+    return f"{row['rating']:+.0f} ({row['rating_low']:+.0f} to {row['rating_high']:+.0f})"
+
+
+def cycles_text(found: list[tuple[str, str, str]]) -> str:
+    return "; ".join(" > ".join([*c, c[0]]) for c in found) or "none"
+
+
 def nash_support(ratings: pd.DataFrame) -> list[str]:
     """The teams of a ratings table with Nash weight, heaviest first."""
     kept = ratings[ratings["nash_weight"] > SUPPORT_WEIGHT]

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Optional
 
 from playstyle_eval.explorer import (
-    EXPLORER_STYLE, elites_table_html, explorer_html, explorer_script,
+    EXPLORER_STYLE, elites_table_html, explorer_html, explorer_script, gif_src,
 )
 from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
@@ -134,9 +134,12 @@ def _repertoire_quality(run_dir: Path) -> str:
 def _league(run_dir: Path) -> str:
     """The matchup matrix and, per participant, its rating, Nash weight, hardest counter and
     what it beats; the Nash support and the cycles."""
-    from playstyle_eval.league import LEAGUE_FILE, LEAGUE_PNG, read_league, standings
+    from playstyle_eval.league import (
+        LEAGUE_FILE, LEAGUE_PNG, counter_text, read_league, standings,
+    )
     from playstyle_eval.ratings import (
-        CYCLE_SHARE, cycles, nash_support, pair_results, ratings_table,
+        CYCLE_SHARE, cycles, cycles_text, nash_support, pair_results, rating_text,
+        ratings_table,
     )
 
     path = run_dir / LEAGUE_FILE
@@ -147,7 +150,8 @@ def _league(run_dir: Path) -> str:
     if (run_dir / LEAGUE_PNG).is_file():
         out.append(_image(run_dir / LEAGUE_PNG, "league matrix"))
     episodes = int(table["episodes"].iloc[0]) if len(table) else 0
-    ratings = {r["team"]: r for r in ratings_table(table).to_dict("records")}
+    rated = ratings_table(table)
+    ratings = {r["team"]: r for r in rated.to_dict("records")}
     out.append(f"<p>Each pair played {episodes} battles per side on the same keys; a cell is "
                "the row's win rate as team 0 against the column as team 1. Over both sides, "
                "best rated first: the Bradley-Terry rating (Elo scale, relative to the "
@@ -157,22 +161,16 @@ def _league(run_dir: Path) -> str:
                "(its win rate there)</th><th>beats</th></tr>")
     for s in sorted(standings(table), key=lambda s: -ratings[s.name]["rating"]):
         r = ratings[s.name]
-        counter = ("none" if s.hardest_counter == "none"
-                   else f"{s.hardest_counter} ({100 * s.counter_win_rate:.0f}%)")
-        out.append(f"<tr><td>{html.escape(s.name)}</td><td>{r['rating']:+.0f} "
-                   f"({r['rating_low']:+.0f} to {r['rating_high']:+.0f})</td>"
+        out.append(f"<tr><td>{html.escape(s.name)}</td><td>{rating_text(r)}</td>"
                    f"<td>{r['nash_weight']:.2f}</td><td>{100 * s.mean_win_rate:.0f}%</td>"
-                   f"<td>{html.escape(counter)}</td>"
+                   f"<td>{html.escape(counter_text(s))}</td>"
                    f"<td>{html.escape(', '.join(s.beats) or '-')}</td></tr>")
     out.append("</table>")
-    support = nash_support(ratings_table(table))
-    found = cycles(pair_results(table))
     out.append(f"<p>Nash support (the teams no single team exploits on average, heaviest "
-               f"first): {html.escape(', '.join(support))}.</p>"
+               f"first): {html.escape(', '.join(nash_support(rated)))}.</p>"
                f"<p>Cycles A &gt; B &gt; C &gt; A, each edge at least "
                f"{100 * CYCLE_SHARE:.0f} % over both sides: "
-               + (html.escape("; ".join(" > ".join([*c, c[0]]) for c in found)) or "none")
-               + ".</p>")
+               f"{html.escape(cycles_text(cycles(pair_results(table))))}.</p>")
     return "".join(out)
 
 
@@ -203,13 +201,6 @@ def _lineage(run_dir: Path) -> str:
     return "".join(out)
 
 
-def _gif_src(gif: Path, page_dir: Optional[Path]) -> str:
-    """A GIF's address from the page: relative to it, so that the run directory can move."""
-    import os
-
-    return Path(os.path.relpath(gif, page_dir) if page_dir is not None else gif).as_posix()
-
-
 def _gifs(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
     gifs = sorted(gif_dir.glob("cell_*.gif"), key=lambda p: int(p.stem.split("_")[1])) \
         if gif_dir.is_dir() else []
@@ -220,7 +211,7 @@ def _gifs(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
     if meta.is_file():
         captions = {e["file"]: e["caption"] for e in json.loads(meta.read_text())}
     figs = [
-        f'<figure><img src="{html.escape(_gif_src(g, page_dir))}" alt="{g.stem}" '
+        f'<figure><img src="{html.escape(gif_src(g, page_dir))}" alt="{g.stem}" '
         f'loading="lazy"><figcaption>'
         f"{html.escape(captions.get(g.name, g.stem))}</figcaption></figure>"
         for g in gifs

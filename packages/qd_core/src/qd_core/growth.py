@@ -157,6 +157,11 @@ def _placement_fn(scenario: str, network: NetworkConfig, num_envs: int):
     return jax.jit(lambda stacked, key: jax.lax.map(lambda p: one(p, key), stacked))
 
 
+def placement_key(seed: int, r: int) -> jax.Array:
+    """The key of round `r`'s placement battles."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), PLACEMENT_STREAM + r)
+
+
 def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequence[int],
                 scenario: str, network: NetworkConfig, num_envs: int, key) -> list[PlacedTeam]:
     """Play every team on the same `num_envs` fresh envs; padded to a multiple of 8 teams so
@@ -320,9 +325,8 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
         teams, team_labels, stored = _round_teams(out, r, initial, labels)
         if (r, "place") not in finished:
             report(r, "place", f"placing {len(teams)} teams on {cfg.placement_envs} fresh envs")
-            key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), PLACEMENT_STREAM + r)
             placed = place_teams(teams, team_labels, stored, scenario, network,
-                                 cfg.placement_envs, key)
+                                 cfg.placement_envs, placement_key(cfg.seed, r))
             targets = choose_targets(placed, _attempts(out, r), cfg.seeds_per_round,
                                      cfg.strong_win_rate, cfg.max_attempts, cfg.reach)
             atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS,
@@ -369,10 +373,10 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
         seed_teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
         seed_labels = [f"round {r} seed {i}" for i in range(len(seed_teams))]
         if not (rdir / SEED_PLACEMENT_FILE).is_file():
-            # The same key as the round's placement: the seeds play the teams' battles.
-            key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), PLACEMENT_STREAM + r)
+            # The round's placement key: the seeds play the teams' battles.
             placed_seeds = place_teams(seed_teams, seed_labels, [-1] * len(seed_teams),
-                                       scenario, network, cfg.placement_envs, key)
+                                       scenario, network, cfg.placement_envs,
+                                       placement_key(cfg.seed, r))
             atomic_write_csv(rdir / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
                              [asdict(p) for p in placed_seeds])
         population, population_labels = _round_population(

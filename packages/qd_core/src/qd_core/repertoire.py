@@ -27,8 +27,8 @@ import numpy as np
 
 from qd_core import __version__
 from qmix_rl.checkpoint import (
-    CheckpointError, check_format, load_state, params_to_tensors, read_state_info, save_policy,
-    save_state, tensors_to_params,
+    CheckpointError, PolicyCheckpoint, check_format, load_state, params_to_tensors,
+    read_state_info, save_policy, save_state, tensors_to_params,
 )
 from qmix_rl.fileio import FileFormatError, load_safetensors, save_safetensors
 from qmix_rl.config import NetworkConfig
@@ -136,16 +136,23 @@ def load_repertoire(path: str | Path) -> Repertoire:
                       meta.get("package_version", "?"), path)
 
 
-def export_elite(repertoire: Repertoire, cell: int, out: Path) -> Path:
-    """Write one elite as a standalone policy checkpoint that `qmix_rl.load_policy` reads."""
-    params = repertoire.elite(cell)
+def elite_checkpoint(repertoire: Repertoire, cell: int) -> PolicyCheckpoint:
+    """One elite as an in-memory policy checkpoint (what `export_elite` writes), for
+    `qmix_rl.Policy(checkpoint, team)`; `extra` names its source, cell, fitness and
+    descriptor."""
     extra = {
         "source": str(repertoire.path), "cell": int(cell),
         "fitness": float(repertoire.fitness[cell]),
         "descriptor": [float(x) for x in repertoire.descriptor[cell]],
     }
-    return save_policy(Path(out), params, repertoire.spec, repertoire.network,
-                       repertoire.config, extra)
+    return PolicyCheckpoint(repertoire.elite(cell), repertoire.spec, repertoire.network,
+                            repertoire.config, extra, __version__, None)
+
+
+def export_elite(repertoire: Repertoire, cell: int, out: Path) -> Path:
+    """Write one elite as a standalone policy checkpoint that `qmix_rl.load_policy` reads."""
+    ck = elite_checkpoint(repertoire, cell)
+    return save_policy(Path(out), ck.params, ck.spec, ck.network, ck.config, ck.extra)
 
 
 # --- run state --------------------------------------------------------------------------

@@ -24,6 +24,7 @@ Exported with jax2onnx (the `onnx` extra of qmix-rl).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -43,22 +44,16 @@ def team_step(policy):
     `policy`'s team (a `qmix_rl.Policy`) on arrays, as the ONNX graph computes it."""
 
     def step(obs, avail, hidden):
-        rows, mask = obs, avail > 0.5
-        if policy.team == 1:
-            rows, mask = policy._adapter.observation(rows), policy._adapter.avail(mask)
-        hidden, q = policy.nets.act_step(policy.params.agent, hidden[None],
-                                         policy.team_env.policy_obs(rows)[None], mask[None])
-        actions = jnp.argmax(q[0], axis=-1)
-        if policy.team == 1:
-            actions = policy._adapter.actions(actions)
-        return actions.astype(jnp.int32), hidden[0], q[0]
+        actions, hidden, q = policy.step(hidden, obs, avail > 0.5)
+        return actions.astype(jnp.int32), hidden, q
 
     return step
 
 
-def onnx_model(policy, metadata: dict | None = None):
-    """The ONNX ModelProto of `policy`'s team step (module docstring); `metadata` adds
-    entries to the graph's metadata."""
+def onnx_model(policy):
+    """The ONNX ModelProto of `policy`'s team step (module docstring); its metadata also
+    holds the checkpoint's `extra` entries (for an exported elite: its cell, fitness,
+    descriptor and source)."""
     try:
         from jax2onnx import to_onnx
     except ImportError:
@@ -70,17 +65,17 @@ def onnx_model(policy, metadata: dict | None = None):
                     model_name=f"qmix_team_{spec.scenario}_team{policy.team}",
                     input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
                     return_mode="proto")
-    meta = dict(scenario=spec.scenario, team=str(policy.team), num_agents=str(n),
-                raw_obs_size=str(raw), num_actions=str(spec.num_actions),
-                hidden_size=str(net.hidden_size),
-                agents=",".join(policy.agents), **(metadata or {}))
+    meta = {**(policy.checkpoint.extra or {}),
+            **dict(scenario=spec.scenario, team=policy.team, num_agents=n, raw_obs_size=raw,
+                   num_actions=spec.num_actions, hidden_size=net.hidden_size,
+                   agents=",".join(policy.agents))}
     for key, value in meta.items():
         entry = model.metadata_props.add()
-        entry.key, entry.value = key, str(value)
+        entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
     return model
 
 
-def export_onnx(policy, path: str | Path, metadata: dict | None = None) -> Path:
+def export_onnx(policy, path: str | Path) -> Path:
     """Write `policy`'s team step as an ONNX file, atomically."""
-    atomic_write_bytes(Path(path), onnx_model(policy, metadata).SerializeToString())
+    atomic_write_bytes(Path(path), onnx_model(policy).SerializeToString())
     return Path(path)

@@ -59,16 +59,23 @@ class Policy:
         """Greedy actions {agent: int} of this policy's team for one env, and the next GRU
         state. `obs` and `avail_actions` are the env's dicts (other agents are ignored)."""
         rows = jnp.stack([obs[a] for a in self.agents])
-        avail = jnp.stack([avail_actions[a] for a in self.agents])
+        avail = self.team_env.policy_avail([avail_actions[a] for a in self.agents])
+        actions, hidden, _ = self.step(hidden, rows, avail)
+        return {a: actions[i] for i, a in enumerate(self.agents)}, hidden
+
+    def step(self, hidden, rows, avail):
+        """`act` on arrays, in this policy's side's frame: hidden (units, H), rows (units,
+        raw_obs_size) of raw observations in `agents` order, avail (units, num_actions)
+        bool -> (actions (units,), next hidden, masked Q-values in the frame the team was
+        trained in). The ONNX export traces this (qmix_rl.onnx_export)."""
         if self.team == 1:
             rows, avail = self._adapter.observation(rows), self._adapter.avail(avail)
         hidden, q = self.nets.act_step(self.params.agent, hidden[None],
-                                       self.team_env.policy_obs(rows)[None],
-                                       self.team_env.policy_avail(avail)[None])
+                                       self.team_env.policy_obs(rows)[None], avail[None])
         actions = jnp.argmax(q[0], axis=-1)
         if self.team == 1:
             actions = self._adapter.actions(actions)
-        return {a: actions[i] for i, a in enumerate(self.agents)}, hidden[0]
+        return actions, hidden[0], q[0]
 
 
 def load_policy(ref: str | Path, team: int = 0) -> Policy:
