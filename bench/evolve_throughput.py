@@ -35,7 +35,7 @@ from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.grid import GRID_SHAPE
 from qd_core.repertoire import RUN_STATE_FILE
 from qmix_rl.config import NetworkConfig
-from qmix_rl.memory import release_free_memory
+from smax_runtime.memory import release_free_memory
 from qmix_rl.packing import fits, packed_levels
 from qmix_rl.replay import Segment, add, sample
 from timing import timed_in_one_call

@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from qmix_rl.config import MATMUL_DTYPES, NetworkConfig, PretrainConfig
-from qmix_rl.env import ENV_KWARGS
+from smax_runtime.env import ENV_KWARGS
 from timing import warm_pretraining_loop
 
 

@@ -27,8 +27,8 @@ from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import REPERTOIRE_FILE, load_repertoire
 from qd_core.run import read_run_config
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
-from qmix_rl.devices import make_mesh
-from qmix_rl.env import TeamEnv
+from smax_runtime.devices import make_mesh
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import half_precision, init_buffer
 from qmix_rl.rollout import greedy_rollout

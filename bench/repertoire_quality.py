@@ -47,9 +47,9 @@ from qd_core.config import PG_PARENTS, EmitterConfig, EvolveConfig, GrowthConfig
 from qd_core.evolve import compile_chunks, initial_population, make_evolution
 from qd_core.repertoire import Repertoire
 from qd_core.run import load_seed_policies
-from qmix_rl.memory import release_free_memory
-from qmix_rl.config import SeedsConfig, seed_pretrain_defaults
-from qmix_rl.shaping import run_seeds
+from smax_runtime.memory import release_free_memory
+from qd_core.config import SeedsConfig, seed_pretrain_defaults
+from qd_core.shaping import run_seeds
 
 
 def as_repertoire(qdax_repertoire, spec, network) -> Repertoire:

@@ -44,8 +44,8 @@ def measure(devices: int, size: str, iterations: int, updates: int) -> dict:
     from qd_core.config import EmitterConfig, EvolveConfig
     from qd_core.evolve import compile_chunks, initial_population, make_evolution
     from qmix_rl.config import NetworkConfig, PretrainConfig
-    from qmix_rl.devices import make_mesh, to_mesh
-    from qmix_rl.env import TeamEnv
+    from smax_runtime.devices import make_mesh, to_mesh
+    from smax_runtime.env import TeamEnv
     from qmix_rl.networks import TeamNetworks
     from qmix_rl.train import compile_updates, make_pretrainer
 

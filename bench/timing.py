@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 
 from qmix_rl.config import PretrainConfig
-from qmix_rl.env import TeamEnv
-from qmix_rl.memory import release_free_memory
+from smax_runtime.env import TeamEnv
+from smax_runtime.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.train import compile_updates, make_pretrainer
 

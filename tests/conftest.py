@@ -23,7 +23,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from qmix_rl.config import NetworkConfig, PretrainConfig  # noqa: E402
-from qmix_rl.env import TeamEnv  # noqa: E402
+from smax_runtime.env import TeamEnv  # noqa: E402
 from qmix_rl.networks import TeamNetworks  # noqa: E402
 from qmix_rl.train import make_pretrainer  # noqa: E402
 

@@ -6,7 +6,7 @@ import pytest
 
 from conftest import TINY_NET, tiny_config
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, params_to_tensors, save_policy
-from qmix_rl.fileio import load_safetensors, save_safetensors
+from smax_runtime.fileio import load_safetensors, save_safetensors
 from qmix_rl.policy import load_policy
 from qmix_rl.pretrain import POLICY_FILE, run_pretraining
 
@@ -151,7 +151,7 @@ def test_streamed_safetensors_read_back_with_the_safetensors_package(tmp_path):
     from safetensors import safe_open
     from safetensors.numpy import load_file
 
-    from qmix_rl.fileio import write_safetensors
+    from smax_runtime.fileio import write_safetensors
 
     rng = np.random.default_rng(0)
     tensors = {

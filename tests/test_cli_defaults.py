@@ -7,7 +7,8 @@ from playstyle_eval.config import LeagueConfig, ReevaluationConfig
 from qd_cli.common import parse_count
 from qd_cli.main import app
 from qd_core.config import EmitterConfig, EvolveConfig
-from qmix_rl.config import PretrainConfig, SeedsConfig, seed_pretrain_defaults
+from qmix_rl.config import PretrainConfig
+from qd_core.config import SeedsConfig, seed_pretrain_defaults
 
 EVOLVE, EMIT, PRE = EvolveConfig(), EmitterConfig(), PretrainConfig()
 SEEDS, SEED_TRAIN = SeedsConfig(), seed_pretrain_defaults()

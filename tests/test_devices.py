@@ -18,8 +18,8 @@ import pytest
 from typer.testing import CliRunner
 
 from qd_cli.main import app
-from qmix_rl.devices import DeviceError, check_divides, initialize_distributed, make_mesh
-from qmix_rl.fileio import load_safetensors
+from smax_runtime.devices import DeviceError, check_divides, initialize_distributed, make_mesh
+from smax_runtime.fileio import load_safetensors
 
 HELPERS = Path(__file__).parent / "helpers"
 

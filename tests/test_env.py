@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qmix_rl.env import SCENARIOS, TeamEnv, UnknownScenarioError, check_scenario
+from smax_runtime.env import SCENARIOS, TeamEnv, UnknownScenarioError, check_scenario
 
 
 def test_unknown_scenario_lists_valid_names():

@@ -20,14 +20,16 @@ from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import (QmixPGEmitter, episodes_to_segments, ga_variation,
                               head_bias_mutation, make_emitter)
 from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution, stack_genotypes
-from qmix_rl.devices import make_mesh
+from smax_runtime.devices import make_mesh
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
-from qd_core.scoring import score_team, score_team_again, score_team_fitness
+from qd_core.scoring import (
+    descriptors_from_stats, score_team, score_team_again, score_team_fitness,
+)
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
-from qmix_rl.rollout import behaviour_descriptors, greedy_rollout
+from qmix_rl.rollout import greedy_rollout
 
 CFG = EvolveConfig(
     num_envs=2, random_init=3, network=TINY_NET, chunk_iterations=2, checkpoint_every=2,
@@ -136,7 +138,7 @@ def test_aimed_pg_training_moves_a_tiny_teams_behaviour_toward_its_target(team_e
                             make_mesh(1), GRID_SHAPE)
     improve = jax.jit(emitter.improve)
     parent = tiny_nets.init(jax.random.PRNGKey(4))
-    behaviour = jax.jit(lambda p: behaviour_descriptors(
+    behaviour = jax.jit(lambda p: descriptors_from_stats(
         greedy_rollout(team_env, tiny_nets, p, jax.random.PRNGKey(9), 32).stats))
 
     def aimed(movement, spread, weight, spread_weight):

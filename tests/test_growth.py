@@ -18,7 +18,7 @@ from qd_core.growth import (
 from qd_core.grid import grid_centroids
 from qd_core.scoring import fitness_from_stats
 from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
-from qmix_rl.config import SeedsConfig
+from qd_core.config import SeedsConfig
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.rollout import greedy_rollout
 
@@ -88,7 +88,7 @@ def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
     view of the teams and seeds placed on the same battles."""
     from dataclasses import asdict, replace
 
-    from qmix_rl.fileio import atomic_write_csv
+    from smax_runtime.fileio import atomic_write_csv
 
     teams = [team(0, 42, 0.9, stored=42), team(1, 42, 0.6, stored=43), team(2, 32, 0.7)]
     seeds = [team(0, 32, 0.95), team(1, 42, 0.5), team(2, 55, 0.3)]

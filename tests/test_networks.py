@@ -128,6 +128,6 @@ def test_agent_network_matches_flax_gru_cell_and_its_autodiff_gradients():
 )
 def test_auto_matmul_dtype_picks_bfloat16_only_where_it_pays(name, hidden, backend, flags,
                                                                expected):
-    from qmix_rl.precision import resolve_matmul_dtype
+    from smax_runtime.precision import resolve_matmul_dtype
 
     assert resolve_matmul_dtype(name, hidden, backend=backend, flags=flags) == expected

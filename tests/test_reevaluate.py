@@ -12,11 +12,11 @@ from playstyle_eval.reevaluate import (
 )
 from playstyle_eval.tags import TAG_NAMES
 from qd_core.repertoire import load_repertoire
-from qd_core.scoring import fitness_from_stats
-from qmix_rl.env import TeamEnv
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qd_core.grid import cell_index
-from qmix_rl.rollout import behaviour_descriptors, greedy_rollout
+from qmix_rl.rollout import greedy_rollout
 
 ENVS = 32
 
@@ -47,7 +47,7 @@ def test_reevaluation_matches_an_independent_rollout(rep, table):
         assert row["fitness"] == pytest.approx(float(fitness_from_stats(plain, 5)), abs=1e-5)
         # The descriptors of the same episodes, and the cell they fall in; the stored ones
         # (the synthetic repertoire stores each cell's centre) are kept beside them.
-        played = np.asarray(behaviour_descriptors(plain))
+        played = np.asarray(descriptors_from_stats(plain))
         assert [row["movement_share"], row["ally_spread"]] == pytest.approx(played.tolist(),
                                                                            abs=1e-6)
         assert row["played_cell"] == int(cell_index(played))

@@ -11,12 +11,14 @@ import pytest
 
 from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.config import QmixLossConfig, SeedsConfig
+from qmix_rl.config import QmixLossConfig
+from qd_core.config import SeedsConfig
+from qd_core.scoring import SPREAD_SCALE, descriptors_from_stats
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, STOP_ACTION, Record,
-    behaviour_descriptors, greedy_rollout, mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, STOP_ACTION, Record, greedy_rollout,
+    mean_pairwise_distance,
 )
-from qmix_rl.shaping import (
+from qd_core.shaping import (
     ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
     stored_behaviour_bonus, stored_step_behaviour,
 )
@@ -88,7 +90,7 @@ def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
     np.testing.assert_array_equal(defined[valid], (acted > 0)[valid])
     np.testing.assert_allclose(share[valid], (moves / np.maximum(acted, 1))[valid], rtol=1e-6)
     np.testing.assert_allclose(moves[valid].sum() / acted[valid].sum(),
-                               float(behaviour_descriptors(result.stats)[0]), rtol=1e-6)
+                               float(descriptors_from_stats(result.stats)[0]), rtol=1e-6)
     assert (~alive[valid]).any()  # allies died: their forced stops are left out
     env_spread, env_pair = jax.vmap(jax.vmap(mean_pairwise_distance))(
         trace.positions[:, :, :n], trace.alive[:, :, :n])

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qmix_rl.env import make_two_sided_smax
-from qmix_rl.sides import SideAdapter, SideError, check_mirrored
+from smax_runtime.env import make_two_sided_smax
+from smax_runtime.sides import SideAdapter, SideError, check_mirrored
 
 
 @pytest.fixture(scope="module")

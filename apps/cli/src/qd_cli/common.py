@@ -113,7 +113,7 @@ def process_id_option():
 def open_devices(devices, coordinator, num_processes, process_id):
     """Join a multi-host run if one is set up, then the mesh to run on; CliError if neither
     can be had."""
-    from qmix_rl.devices import DeviceError, initialize_distributed, make_mesh
+    from smax_runtime.devices import DeviceError, initialize_distributed, make_mesh
 
     try:
         initialize_distributed(coordinator, num_processes, process_id)
@@ -123,6 +123,6 @@ def open_devices(devices, coordinator, num_processes, process_id):
 
 
 def describe_mesh(mesh) -> str:
-    from qmix_rl.devices import describe
+    from smax_runtime.devices import describe
 
     return describe(mesh)

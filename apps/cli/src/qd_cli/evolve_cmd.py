@@ -114,11 +114,11 @@ def evolve(
     # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
     # import does).
     mesh = open_devices(devices, coordinator, num_processes, process_id)
-    from qmix_rl.devices import DeviceError, check_divides, is_writer
+    from smax_runtime.devices import DeviceError, check_divides, is_writer
     from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
     from qd_core.run import CONFIG_FILE, load_seed_policies, read_run_config, run_evolution
     from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.env import UnknownScenarioError
+    from smax_runtime.env import UnknownScenarioError
 
     seeds = []
     try:
@@ -142,7 +142,7 @@ def evolve(
             if pg_offspring < 0 or head_offspring < 0:
                 raise CliError(f"--pg-offspring and --head-offspring cannot be negative, got "
                                f"{pg_offspring} and {head_offspring}")
-            from qmix_rl.env import check_scenario
+            from smax_runtime.env import check_scenario
 
             check_scenario(scenario)
             sizes = {k: v for k, v in (("hidden_size", hidden_size),
@@ -310,7 +310,7 @@ def _export_onnx(repertoire, cell: int, team: int, out: Path) -> Path:
     from qd_core.repertoire import elite_checkpoint
     from qmix_rl.onnx_export import OnnxUnavailable, export_onnx
     from qmix_rl.policy import Policy
-    from qmix_rl.sides import SideError
+    from smax_runtime.sides import SideError
 
     try:
         return export_onnx(Policy(elite_checkpoint(repertoire, cell), team), out)

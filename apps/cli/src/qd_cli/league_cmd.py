@@ -53,9 +53,9 @@ def league(
     from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
     from qd_core.repertoire import RepertoireError
     from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
-    from qmix_rl.fileio import atomic_write_bytes
-    from qmix_rl.env import make_two_sided_smax
-    from qmix_rl.sides import SideError, check_mirrored
+    from smax_runtime.fileio import atomic_write_bytes
+    from smax_runtime.env import make_two_sided_smax
+    from smax_runtime.sides import SideError, check_mirrored
 
     try:
         cfg = LeagueConfig(num_envs=num_envs, seed=seed, pair_batch=pair_batch).validate()

@@ -66,10 +66,10 @@ def pretrain(
     # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
     # import does).
     mesh = open_devices(devices, coordinator, num_processes, process_id)
-    from qmix_rl.devices import DeviceError, check_divides, is_writer
+    from smax_runtime.devices import DeviceError, check_divides, is_writer
     from qmix_rl.checkpoint import CheckpointError
     from qmix_rl.config import NetworkConfig
-    from qmix_rl.env import UnknownScenarioError
+    from smax_runtime.env import UnknownScenarioError
     from qmix_rl.pretrain import (
         TrainingDiverged, check_resumable, read_run_config, run_pretraining,
     )

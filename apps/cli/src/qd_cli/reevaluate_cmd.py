@@ -84,7 +84,7 @@ def reevaluate(
         WIN_RATE_HEATMAP_FILE, summarize_repertoire, win_rate_heatmap_png,
     )
     from playstyle_eval.tags import TagConfigError, load_tag_thresholds
-    from qmix_rl.fileio import atomic_write_bytes
+    from smax_runtime.fileio import atomic_write_bytes
 
     try:
         cfg = ReevaluationConfig(num_envs=num_envs, seed=seed, elite_batch=elite_batch).validate()

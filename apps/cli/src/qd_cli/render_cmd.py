@@ -75,8 +75,8 @@ def render(
 
     from playstyle_eval.render import render_gif
     from playstyle_eval.report import GIF_DIR
-    from qmix_rl.fileio import atomic_write_text
-    from qmix_rl.env import TeamEnv
+    from smax_runtime.fileio import atomic_write_text
+    from smax_runtime.env import TeamEnv
     from qmix_rl.networks import TeamNetworks
 
     if fps < 1:

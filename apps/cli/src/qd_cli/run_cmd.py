@@ -117,7 +117,7 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
             return None, "complete, kept"
         return [*args, "--overwrite"], "starts over (it stopped before its first test)"
     if stage == "seeds":
-        from qmix_rl.shaping import SEEDS_FILE
+        from qd_core.shaping import SEEDS_FILE
 
         if (out / "seeds" / SEEDS_FILE).is_file():
             return None, "complete, kept"
@@ -238,7 +238,7 @@ def run(
             raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
     if data.get("tags"):
         _check_tags(data["tags"], preset_path)
-    from qmix_rl.fileio import atomic_write_text
+    from smax_runtime.fileio import atomic_write_text
 
     if resume is None:
         out = prepare_out_dir(out, overwrite)

@@ -9,7 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from qd_cli.common import CliError, console, discard_unstarted_run, parse_count, prepare_out_dir
-from qmix_rl.config import SeedsConfig, seed_pretrain_defaults
+from qd_core.config import SeedsConfig, seed_pretrain_defaults
 
 # Defaults live in the config dataclasses; the options only show them.
 _SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()
@@ -55,7 +55,7 @@ def seeds(
     from qd_core.grid import cell_index
     from qmix_rl.checkpoint import CheckpointError
     from qmix_rl.pretrain import TrainingDiverged
-    from qmix_rl.shaping import SEEDS_CONFIG_FILE, run_seeds
+    from qd_core.shaping import SEEDS_CONFIG_FILE, run_seeds
 
     try:
         steps = parse_count(total_steps, "--total-steps")

@@ -2,7 +2,7 @@
 
 Every ordered pair (A, B) plays `num_envs` battles, A as team 0 and B as team 1 of JaxMARL's
 base SMAX (both teams acting, with the project's env settings). Team 1's elites act through
-`qmix_rl.sides.SideAdapter`, so they see the battle as they were trained to. Every pair plays
+`smax_runtime.sides.SideAdapter`, so they see the battle as they were trained to. Every pair plays
 the same keys (the same spawns and the same randomness), so differences between pairs are
 the policies'. All pairs run in one compiled call: `lax.map` over batches of pairs, each
 batch vmapped.
@@ -30,10 +30,10 @@ from playstyle_eval.config import LeagueConfig
 from playstyle_eval.reevaluate import wilson_interval
 from qd_core.repertoire import RepertoireError
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import ENV_KWARGS, TeamEnv, TeamSpec, make_two_sided_smax
-from qmix_rl.fileio import atomic_write_csv
+from smax_runtime.env import ENV_KWARGS, TeamEnv, TeamSpec, make_two_sided_smax
+from smax_runtime.fileio import atomic_write_csv
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.sides import SideAdapter
+from smax_runtime.sides import SideAdapter
 
 LEAGUE_FILE = "league.csv"
 LEAGUE_PNG = "league.png"

@@ -193,6 +193,6 @@ def nash_support(ratings: pd.DataFrame) -> list[str]:
 
 
 def write_ratings(ratings: pd.DataFrame, path) -> None:
-    from qmix_rl.fileio import atomic_write_csv
+    from smax_runtime.fileio import atomic_write_csv
 
     atomic_write_csv(path, list(RATINGS_COLUMNS), ratings.to_dict("records"))

@@ -27,9 +27,9 @@ from playstyle_eval.tags import (
 from qd_core.repertoire import Repertoire, RepertoireError
 from qd_core.grid import cell_index
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
-from qmix_rl.fileio import atomic_write_csv
+from smax_runtime.fileio import atomic_write_csv
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamEnv, TeamSpec
+from smax_runtime.env import TeamEnv, TeamSpec
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import Record, greedy_rollout
 

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from qmix_rl.fileio import atomic_write
-from qmix_rl.env import TeamEnv
+from smax_runtime.fileio import atomic_write
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import FIRST_ATTACK_ACTION
 

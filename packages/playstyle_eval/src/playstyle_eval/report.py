@@ -26,7 +26,7 @@ from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
 from playstyle_eval.tags import TagThresholds
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
-from qmix_rl.fileio import atomic_write_text
+from smax_runtime.fileio import atomic_write_text
 
 REPORT_FILE = "report.html"
 GIF_DIR = "gifs"

@@ -4,7 +4,7 @@ Strong cells appear next to strong ones, and the cells just past the strong regi
 stay weak because the offspring that reach them are trained toward return only, and drift
 back to the behaviour that wins (docs/repertoire.md). An aimed offspring is trained toward
 return *and* toward a weaker neighbouring cell's behaviour, with the shaping bonus of
-`qmix_rl.shaping` added to the replayed rewards, in the spirit of DCRL-ME's descriptor-
+`qd_core.shaping` added to the replayed rewards, in the spirit of DCRL-ME's descriptor-
 conditioned actor:
 
     its target is the centroid of one of its parent's four neighbouring cells (inside the

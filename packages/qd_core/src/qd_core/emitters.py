@@ -29,13 +29,13 @@ from qd_core.aiming import aim_targets
 from qd_core.config import EmitterConfig
 from qd_core.selection import FrontierSelector
 from qmix_rl.config import QmixLossConfig
-from qmix_rl.devices import AXIS
-from qmix_rl.env import TeamEnv
+from smax_runtime.devices import AXIS
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import Q_HEAD, TeamNetworks, TeamParams
 from qmix_rl.packing import packed_levels
 from qmix_rl.replay import ReplayBuffer, Segment, add, half_precision, init_buffer, sample
 from qmix_rl.rollout import Record, Transitions, greedy_rollout
-from qmix_rl.shaping import stored_behaviour_bonus
+from qd_core.shaping import stored_behaviour_bonus
 from qmix_rl.train import episode_gradient_updates
 
 

@@ -1,7 +1,7 @@
 """MAP-Elites over QMIX teams on QDax: the scoring function and the compiled pieces of the
 loop (initial repertoire, chunks of iterations); the config is `qd_core.config.EvolveConfig`.
 
-The pieces run on a mesh of devices (qmix_rl.devices): each device scores and trains its
+The pieces run on a mesh of devices (smax_runtime.devices): each device scores and trains its
 share of an iteration's offspring, and the repertoire and emitter state are replicated.
 `run.py` drives these pieces and writes the run directory; this module holds no I/O.
 """
@@ -23,9 +23,9 @@ from qd_core.config import EvolveConfig
 from qd_core.emitters import episode_segment_example, make_emitter
 from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team, score_team_again, score_team_fitness
-from qmix_rl.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
-from qmix_rl.env import TeamEnv
-from qmix_rl.memory import release_free_memory
+from smax_runtime.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
+from smax_runtime.env import TeamEnv
+from smax_runtime.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), as the thesis defines it
@@ -94,7 +94,7 @@ def stack_genotypes(genotypes: Sequence[TeamParams]) -> TeamParams:
 
 def make_evolution(cfg: EvolveConfig, mesh: Mesh | None = None) -> Evolution:
     """The compiled pieces for `cfg` on `mesh` (default: every local device, see
-    qmix_rl.devices.make_mesh); configs that differ only in settings the compiled code does
+    smax_runtime.devices.make_mesh); configs that differ only in settings the compiled code does
     not see (length, seed, checkpointing) share them, so a process compiles once. Raises
     qmix_rl's DeviceError when the offspring do not split evenly over the mesh."""
     mesh = make_mesh() if mesh is None else mesh

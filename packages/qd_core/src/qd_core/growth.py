@@ -12,7 +12,7 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
    axis before diagonal ones, then the stronger start team (`targets.csv`). A cell is
    tried at most `max_attempts` times;
 3. **shape**: one seed per target is trained from its start team toward the target cell's
-   centre, with qmix_rl.shaping's bonus on both descriptors. Winning pulls a team back
+   centre, with qd_core.shaping's bonus on both descriptors. Winning pulls a team back
    toward how it played, so the shaping target overshoots the cell: start + `reach` x
    (centre - start), clipped to [0, 1]. All seeds train at once, vmapped (`seeds/`);
 4. **evolve**: the seeds play the placement's battles too (`seed_placement.csv`), and
@@ -56,8 +56,8 @@ from qd_core.repertoire import (
 from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamEnv
-from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from smax_runtime.env import TeamEnv
+from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import greedy_rollout
 
@@ -284,7 +284,7 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
                evolve_progress: Optional[Callable] = None) -> dict:
     """Run (or with `resume`, continue) growth into `out`, which must exist. Returns a
     summary: rounds run, why it stopped, the run's repertoire path."""
-    from qmix_rl.shaping import SEEDS_FILE, run_seeds
+    from qd_core.shaping import SEEDS_FILE, run_seeds
 
     out = Path(out)
     if resume:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from qd_core.grid import GRID_SHAPE
-from qmix_rl.fileio import atomic_write_bytes
+from smax_runtime.fileio import atomic_write_bytes
 
 
 def pyplot():

@@ -7,7 +7,7 @@
   descriptor (C, 2)   movement share, ally spread of the stored elite
   centroid (C, 2)     the cell's centre; cell index = col + 10 * row
 metadata: format, format_version, package_version, scenario, spec, network, config (JSON),
-sha256 (the checksum, see qmix_rl.fileio).
+sha256 (the checksum, see smax_runtime.fileio).
 
 `run_state.safetensors` holds every array of the loop state (repertoire, emitter state with
 its replay buffer, PRNG key) under its pytree path, and in its metadata the iteration and the
@@ -30,16 +30,16 @@ from qmix_rl.checkpoint import (
     CheckpointError, PolicyCheckpoint, check_format, load_state, params_to_tensors,
     read_state_info, save_policy, save_state, tensors_to_params,
 )
-from qmix_rl.fileio import FileFormatError, load_safetensors, save_safetensors
+from smax_runtime.fileio import FileFormatError, load_safetensors, save_safetensors
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamSpec
+from smax_runtime.env import TeamSpec
 from qmix_rl.networks import TeamParams
 
 REPERTOIRE_FILE = "repertoire.safetensors"
 RUN_STATE_FILE = "run_state.safetensors"
 REPERTOIRE_FORMAT = "qd_core.repertoire"
 RUN_STATE_FORMAT = "qd_core.run_state"
-FORMAT_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
+FORMAT_VERSION = 2  # 2: with a checksum (smax_runtime.fileio)
 
 
 class RepertoireError(FileFormatError):

@@ -34,10 +34,10 @@ from qd_core.repertoire import (
     read_run_state_info, save_repertoire, save_run_state,
 )
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, policy_files
-from qmix_rl.devices import is_writer, to_mesh
-from qmix_rl.fileio import atomic_write_csv, atomic_write_text
+from smax_runtime.devices import is_writer, to_mesh
+from smax_runtime.fileio import atomic_write_csv, atomic_write_text
 from qmix_rl.config import NetworkConfig
-from qmix_rl.memory import release_free_memory
+from smax_runtime.memory import release_free_memory
 from qmix_rl.networks import TeamParams
 
 CONFIG_FILE = "config.json"

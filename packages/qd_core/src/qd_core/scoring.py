@@ -16,11 +16,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qmix_rl.env import TeamEnv
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.rollout import (
-    SPREAD_SCALE, EpisodeStats, Record, Transitions, behaviour_descriptors, greedy_rollout,
-)
+from qmix_rl.rollout import EpisodeStats, Record, Transitions, greedy_rollout
+
+SPREAD_SCALE = 8.0  # ally spread is the mean pairwise distance over a quarter of the map
 
 __all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team",
            "score_team_again", "score_team_fitness"]
@@ -39,8 +39,17 @@ def fitness_from_stats(stats: EpisodeStats, num_allies: int) -> jax.Array:
 
 
 def descriptors_from_stats(stats: EpisodeStats) -> jax.Array:
-    """(movement share, ally spread) pooled over the env axis (last axis)."""
-    return behaviour_descriptors(stats)
+    """(movement share, ally spread) pooled over the env axis (last axis): the QD
+    descriptors (thesis eq 3.3-3.5)."""
+    moves = jnp.sum(stats.move_actions, axis=-1)
+    acted = moves + jnp.sum(stats.attack_actions, axis=-1)
+    # A team that only ever stops has no movement share to speak of; 0 places it with
+    # the teams that never move.
+    movement_share = jnp.where(acted > 0, moves / jnp.maximum(acted, 1.0), 0.0)
+    steps = jnp.sum(stats.spread_steps, axis=-1)
+    spread = jnp.sum(stats.spread_sum, axis=-1) / jnp.maximum(steps, 1.0)
+    ally_spread = jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0)
+    return jnp.stack([movement_share, ally_spread], axis=-1)
 
 
 def score_team(

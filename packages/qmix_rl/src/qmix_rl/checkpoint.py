@@ -1,5 +1,5 @@
 """Policy checkpoints and resumable run states: safetensors files, tensors plus JSON
-metadata and a checksum (written and checked by `qmix_rl.fileio`). No pickle anywhere.
+metadata and a checksum (written and checked by `smax_runtime.fileio`). No pickle anywhere.
 
 Policy metadata: format name and version, package version, scenario, TeamSpec sizes,
 NetworkConfig and the full training config. Loading rebuilds the expected parameter tree from
@@ -24,14 +24,14 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 
 from qmix_rl import __version__
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamSpec, scenario_spec
-from qmix_rl.fileio import (
+from smax_runtime.env import TeamSpec, scenario_spec
+from smax_runtime.fileio import (
     FileFormatError, SafetensorsReader, load_safetensors, read_metadata, save_safetensors,
 )
 from qmix_rl.networks import TeamNetworks, TeamParams
 
 FORMAT = "qmix_rl.policy"
-FORMAT_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
+FORMAT_VERSION = 2  # 2: with a checksum (smax_runtime.fileio)
 BUILTIN_PREFIX = "builtin:"
 BUILTIN_DIR = Path(__file__).parent / "policies"
 

@@ -86,7 +86,7 @@ class PretrainConfig:
 
     def validate(self) -> None:
         """Raise ValueError saying which setting is wrong and what would be valid."""
-        from qmix_rl.env import check_scenario
+        from smax_runtime.env import check_scenario
 
         check_scenario(self.scenario)
         positive = (
@@ -116,7 +116,7 @@ class PretrainConfig:
 
     def resolved(self) -> "PretrainConfig":
         """This config with "auto" settings replaced by what they mean on the machine running it."""
-        from qmix_rl.precision import resolve_matmul_dtype
+        from smax_runtime.precision import resolve_matmul_dtype
 
         return replace(self, train_matmul_dtype=resolve_matmul_dtype(
             self.train_matmul_dtype, self.network.hidden_size))
@@ -136,61 +136,3 @@ class PretrainConfig:
         if "loss" in d:
             d["loss"] = QmixLossConfig(**d["loss"])
         return cls(**d)
-
-
-# Either side of the bundled 2s3z policy's movement share (~0.3): a target is a direction
-# to pull in, and winning pulls back, so a seed lands between its target and its start.
-DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
-
-
-def seed_pretrain_defaults() -> PretrainConfig:
-    """Training settings of a seed: the CPU-sized recipe of the bundled policy, a small
-    replay (one per seed) and little exploration, since every seed starts strong. 1.5e6
-    steps per seed made `builtin:2s3z_seeds`; at 2e5 the seeds move too little to help."""
-    return PretrainConfig(
-        total_steps=1_500_000, num_envs=16, gradient_steps=2, learning_rate=3e-4,
-        buffer_size=500, learning_starts=2_048, eps_start=0.2, eps_finish=0.05,
-        eps_decay=0.5, test_envs=128, train_matmul_dtype="float32",
-    )
-
-
-@dataclass(frozen=True)
-class SeedsConfig:
-    """One `qd seeds` run. `train.total_steps` is per seed; `train.network` is replaced by
-    the init policy's sizes."""
-
-    init_policy: str = "builtin:2s3z"
-    targets: tuple[float, ...] = DEFAULT_TARGETS  # movement shares, one seed each
-    weight: float = 0.05
-    # Ally spreads, one per seed, or () for no spread term.
-    spread_targets: tuple[float, ...] = ()
-    spread_weight: float = 0.1
-    train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
-
-    def __post_init__(self):  # JSON gives lists
-        object.__setattr__(self, "targets", tuple(map(float, self.targets)))
-        object.__setattr__(self, "spread_targets", tuple(map(float, self.spread_targets)))
-
-    def validate(self) -> None:
-        if not self.targets:
-            raise ValueError("give at least one behaviour target")
-        for t in self.targets:
-            if not 0.0 <= t <= 1.0:
-                raise ValueError(f"a target is a movement share in [0, 1], got {t}")
-        if not self.weight > 0:
-            raise ValueError(f"the shaping weight must be positive, got {self.weight}")
-        if self.spread_targets:
-            if len(self.spread_targets) != len(self.targets):
-                raise ValueError(
-                    f"give one spread target per movement target or none: "
-                    f"{len(self.spread_targets)} spread targets for {len(self.targets)} seeds")
-            for t in self.spread_targets:
-                if not 0.0 <= t <= 1.0:
-                    raise ValueError(f"a spread target is an ally spread in [0, 1], got {t}")
-            if not self.spread_weight > 0:
-                raise ValueError(
-                    f"the spread shaping weight must be positive, got {self.spread_weight}")
-        self.train.validate()
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)

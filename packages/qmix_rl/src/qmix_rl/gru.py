@@ -30,7 +30,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from qmix_rl.precision import product as _matmul
+from smax_runtime.precision import product as _matmul
 
 
 def _gate_columns(w: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from qmix_rl.config import NetworkConfig
-from qmix_rl.env import TeamSpec
+from smax_runtime.env import TeamSpec
 from qmix_rl.gru import gru_layer
-from qmix_rl.precision import dense_dot_general, resolve_matmul_dtype
+from smax_runtime.precision import dense_dot_general, resolve_matmul_dtype
 
 
 # flax's automatic name of AgentQNetwork's last Dense layer, the Q head (one output per

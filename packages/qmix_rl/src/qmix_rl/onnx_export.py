@@ -15,7 +15,7 @@ The graph is one step of the whole team, greedy as `qmix_rl.Policy.act`:
 
 Inside it appends the one-hot unit id that the shared network reads, runs Dense + ReLU ->
 GRU -> Q head, masks unavailable actions and takes the argmax. With `team=1` SMAX's side
-adapter (`qmix_rl.sides`) is inside the graph too: the graph reads and returns team 1's
+adapter (`smax_runtime.sides`) is inside the graph too: the graph reads and returns team 1's
 observations and actions as SMAX gives and takes them. The layout of an observation is in
 docs/engines.md. The graph's metadata records the scenario, the team and the sizes.
 
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 
-from qmix_rl.fileio import atomic_write_bytes
+from smax_runtime.fileio import atomic_write_bytes
 
 INPUT_NAMES = ("obs", "avail", "hidden")
 OUTPUT_NAMES = ("actions", "hidden_out", "q_values")

@@ -9,9 +9,9 @@ import jax
 import jax.numpy as jnp
 
 from qmix_rl.checkpoint import load_policy_checkpoint
-from qmix_rl.env import TeamEnv, make_two_sided_smax
+from smax_runtime.env import TeamEnv, make_two_sided_smax
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.sides import SideAdapter
+from smax_runtime.sides import SideAdapter
 
 
 class Policy:
@@ -26,7 +26,7 @@ class Policy:
 
     With `team=1` it controls the enemies of a two-sided SMAX (`make_env()` then gives
     JaxMARL's base `SMAX`, both teams acting); `act` reads the `enemy_<i>` entries and
-    returns actions for them, through `qmix_rl.sides.SideAdapter`.
+    returns actions for them, through `smax_runtime.sides.SideAdapter`.
 
     `act` is jitted; reset `hidden` with `initial_hidden()` when an episode starts.
     """

@@ -31,19 +31,19 @@ from qmix_rl.checkpoint import (
     CheckpointError, load_policy_checkpoint, load_state, read_state_info, save_policy,
     save_state,
 )
-from qmix_rl.devices import is_writer, to_mesh
-from qmix_rl.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from smax_runtime.devices import is_writer, to_mesh
+from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from qmix_rl.config import PretrainConfig
-from qmix_rl.env import TeamEnv
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
-from qmix_rl.memory import release_free_memory
+from smax_runtime.memory import release_free_memory
 from qmix_rl.train import compile_updates, make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
 CONFIG_FILE = "config.json"
 TRAIN_STATE_FILE = "train_state.safetensors"
 TRAIN_STATE_FORMAT = "qmix_rl.train_state"
-TRAIN_STATE_VERSION = 2  # 2: with a checksum (qmix_rl.fileio)
+TRAIN_STATE_VERSION = 2  # 2: with a checksum (smax_runtime.fileio)
 STATE_SAVE_GAP = 19.0  # see save_train_state
 CURVE_COLUMNS = ("env_steps", "test_return", "test_win_rate", "loss", "wall_time")
 

@@ -13,14 +13,13 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from qmix_rl.env import TeamEnv
+from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
 
 # SMAX discrete actions: 0-3 move, 4 stop, 5+i attack enemy i.
 NUM_MOVE_ACTIONS = 4
 STOP_ACTION = 4
 FIRST_ATTACK_ACTION = 5
-SPREAD_SCALE = 8.0  # ally spread is the mean pairwise distance over a quarter of the map
 
 
 @dataclass(frozen=True)
@@ -174,17 +173,3 @@ def greedy_rollout(
             unit_teams=env_state.state.unit_teams,
         )
     return RolloutResult(stats=stats, transitions=out.get("transitions"), units=trace)
-
-
-def behaviour_descriptors(stats: EpisodeStats) -> jax.Array:
-    """(movement share, ally spread) pooled over the env axis (last axis): the QD
-    descriptors (thesis eq 3.3-3.5, see qd_core.scoring)."""
-    moves = jnp.sum(stats.move_actions, axis=-1)
-    acted = moves + jnp.sum(stats.attack_actions, axis=-1)
-    # A team that only ever stops has no movement share to speak of; 0 places it with
-    # the teams that never move.
-    movement_share = jnp.where(acted > 0, moves / jnp.maximum(acted, 1.0), 0.0)
-    steps = jnp.sum(stats.spread_steps, axis=-1)
-    spread = jnp.sum(stats.spread_sum, axis=-1) / jnp.maximum(steps, 1.0)
-    ally_spread = jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0)
-    return jnp.stack([movement_share, ally_spread], axis=-1)

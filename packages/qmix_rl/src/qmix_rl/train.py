@@ -6,7 +6,7 @@ One update = one epsilon-greedy rollout of `rollout_steps` in every env (auto-re
 envs carry on across updates), its segments into the replay buffer, then `gradient_steps`
 gradient steps on uniform minibatches, then the target network update.
 
-On a mesh of several devices (qmix_rl.devices) the envs and each minibatch are split over
+On a mesh of several devices (smax_runtime.devices) the envs and each minibatch are split over
 the devices, data-parallel: XLA sums the loss, and so the gradients, across them. The replay
 buffer and the parameters are replicated, so every device samples the same minibatches it
 would alone and the result is the one-device result up to the order of float additions.
@@ -23,10 +23,10 @@ import optax
 from jax.sharding import Mesh
 
 from qmix_rl.config import PretrainConfig
-from qmix_rl.devices import check_divides, make_mesh, replicated, replicated_shapes, split_along
-from qmix_rl.env import TeamEnv
+from smax_runtime.devices import check_divides, make_mesh, replicated, replicated_shapes, split_along
+from smax_runtime.env import TeamEnv
 from qmix_rl.loss import agent_q_values, qmix_loss
-from qmix_rl.memory import release_free_memory
+from smax_runtime.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import PackLevel, fits, pack_episodes
 from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample

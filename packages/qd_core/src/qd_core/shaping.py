@@ -34,18 +34,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
-from qmix_rl.config import SeedsConfig
-from qmix_rl.devices import make_mesh
-from qmix_rl.env import TeamEnv
-from qmix_rl.fileio import atomic_write_csv, atomic_write_text
-from qmix_rl.memory import release_free_memory
+from smax_runtime.devices import make_mesh
+from smax_runtime.env import TeamEnv
+from smax_runtime.fileio import atomic_write_csv, atomic_write_text
+from smax_runtime.memory import release_free_memory
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, SPREAD_SCALE, behaviour_descriptors, greedy_rollout,
-    mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, greedy_rollout, mean_pairwise_distance,
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
+
+from qd_core.config import SeedsConfig
+from qd_core.scoring import SPREAD_SCALE, descriptors_from_stats
 
 class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state
@@ -226,7 +227,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     def evaluate(stacked: TeamParams, key):
         def one(params):
             stats = greedy_rollout(plain_env, nets, params, key, train.test_envs).stats
-            return jnp.mean(stats.won), behaviour_descriptors(stats)
+            return jnp.mean(stats.won), descriptors_from_stats(stats)
         # One seed after another: every rollout is already batched over test envs.
         return jax.lax.map(one, stacked)
 
