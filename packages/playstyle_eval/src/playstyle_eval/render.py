@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -175,6 +175,40 @@ def _check_ticks_per_frame(team_env: TeamEnv, ticks_per_frame: int) -> None:
         raise ValueError(f"ticks_per_frame must divide {w} (world ticks per env step)")
 
 
+class _UnitInk(NamedTuple):
+    """How an episode's units are drawn: sizes, teams, letters and the palette's inks."""
+
+    radius: np.ndarray
+    teams: np.ndarray
+    letters: list
+    font: Any
+    ink: dict
+    team_ink: list
+    line_ink: list
+
+
+def _draw_units(d, xy, alive, target, health_share, units: _UnitInk) -> None:
+    """One frame's units: the dead as rings, attack lines, the alive with letters, then the
+    health bars."""
+    radius, ink = units.radius, units.ink
+    for u in np.flatnonzero(~alive):
+        r = radius[u] * 0.7
+        d.ellipse([xy[u, 0] - r, xy[u, 1] - r, xy[u, 0] + r, xy[u, 1] + r],
+                  outline=ink[DEAD_COLOUR], width=1)
+    for u in np.flatnonzero(target >= 0):  # lines under the units they join
+        d.line([tuple(xy[u]), tuple(xy[target[u]])], fill=units.line_ink[units.teams[u]],
+               width=2)
+    for u in np.flatnonzero(alive):
+        x, y, r = xy[u, 0], xy[u, 1], radius[u]
+        d.ellipse([x - r, y - r, x + r, y + r], fill=units.team_ink[units.teams[u]])
+        d.text((x, y), units.letters[u], fill=ink[WHITE], font=units.font, anchor="mm")
+    for u in np.flatnonzero(alive):  # after all units, so that none hides a bar
+        x, top, r = xy[u, 0] - radius[u], xy[u, 1] - radius[u] - 5, radius[u]
+        frac = float(np.clip(health_share[u], 0.0, 1.0))
+        d.rectangle([x, top, x + 2 * r, top + 2], fill=ink[HEALTH_LOST])
+        d.rectangle([x, top, x + 2 * r * frac, top + 2], fill=ink[HEALTH_LEFT])
+
+
 def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
           ticks_per_frame: int) -> list[Image.Image]:
     """The frames as paletted images: drawing straight into one fixed palette spares GIF
@@ -212,6 +246,7 @@ def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
     ink = {c: colours.index(c) for c in set(colours)}
     team_ink = [ink[c] for c in TEAM_COLOURS]
     line_ink = [ink[c] for c in LINE_COLOURS]
+    units = _UnitInk(radius, teams, letters, unit_font, ink, team_ink, line_ink)
 
     # What never changes is drawn once, antialiased in RGB, then mapped onto the palette.
     bg_rgb = Image.new("RGB", (size, size), BACKGROUND)
@@ -241,22 +276,8 @@ def _draw(ticks: EpisodeTicks, team_env: TeamEnv, caption: str, size: int,
         # the GIF has exactly the frames drawn here.
         status = f"step {ticks.env_step[f]}/{max_steps}   t {ticks.tick[f] * dt:5.2f} s"
         d.text((pad, status_y), status, fill=ink[INK], font=caption_font, anchor="lm")
-        xy, alive, target = to_px(ticks.positions[f]), ticks.alive[f], ticks.attack_target[f]
-        for u in np.flatnonzero(~alive):
-            r = radius[u] * 0.7
-            d.ellipse([xy[u, 0] - r, xy[u, 1] - r, xy[u, 0] + r, xy[u, 1] + r],
-                      outline=ink[DEAD_COLOUR], width=1)
-        for u in np.flatnonzero(target >= 0):  # lines under the units they join
-            d.line([tuple(xy[u]), tuple(xy[target[u]])], fill=line_ink[teams[u]], width=2)
-        for u in np.flatnonzero(alive):
-            x, y, r = xy[u, 0], xy[u, 1], radius[u]
-            d.ellipse([x - r, y - r, x + r, y + r], fill=team_ink[teams[u]])
-            d.text((x, y), letters[u], fill=ink[WHITE], font=unit_font, anchor="mm")
-        for u in np.flatnonzero(alive):  # after all units, so that none hides a bar
-            x, top, r = xy[u, 0] - radius[u], xy[u, 1] - radius[u] - 5, radius[u]
-            frac = float(np.clip(ticks.health[f, u] / max_health[u], 0.0, 1.0))
-            d.rectangle([x, top, x + 2 * r, top + 2], fill=ink[HEALTH_LOST])
-            d.rectangle([x, top, x + 2 * r * frac, top + 2], fill=ink[HEALTH_LEFT])
+        _draw_units(d, to_px(ticks.positions[f]), ticks.alive[f], ticks.attack_target[f],
+                    ticks.health[f] / max_health, units)
         frames.append(img)
     return frames
 

@@ -114,40 +114,25 @@ def pad_to_multiple(tree, n: int, multiple: int):
 
 
 @lru_cache(maxsize=4)
-def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
-    team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
+def _each_genotype(score_one: Callable, mesh: Mesh) -> Callable:
+    """score_one(params, key) as (genotypes, key) -> its results stacked, one key of the
+    split per genotype. Each device scores whole genotypes: a genotype's episodes,
+    fitness and descriptors are computed as on one device, whatever the device count."""
+    split = jax.shard_map(jax.vmap(score_one), mesh=mesh, in_specs=PartitionSpec(AXIS),
+                          out_specs=PartitionSpec(AXIS), check_vma=False)
 
-    def each_genotype(score_one: Callable) -> Callable:
-        """score_one(params, key) as (genotypes, key) -> its results stacked, one key of the
-        split per genotype. Each device scores whole genotypes: a genotype's episodes,
-        fitness and descriptors are computed as on one device, whatever the device count."""
-        split = jax.shard_map(jax.vmap(score_one), mesh=mesh, in_specs=PartitionSpec(AXIS),
-                              out_specs=PartitionSpec(AXIS), check_vma=False)
-
-        def score_all(genotypes: TeamParams, key):
-            n = jax.tree.leaves(genotypes)[0].shape[0]
-            keys = jax.random.split(key, n)
-            # An iteration's batch divides the device count (make_evolution checks); the
-            # initial population and the grid need not, and are padded with copies whose
-            # scores are dropped.
-            padded = pad_to_multiple((genotypes, keys), n, mesh.size)
-            return jax.tree.map(lambda x: x[:n], split(*padded))
-        return score_all
-
-    score_offspring = each_genotype(
-        lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs))
-    score_elites_again = each_genotype(
-        lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs))
-    score_entrants_again = each_genotype(
-        lambda p, k: score_team_again(team_env, nets, p, k, cfg.confirm_envs))
-
-    def scoring_function(genotypes: TeamParams, key):
+    def score_all(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]
-        scores, episodes = score_offspring(genotypes, key)
-        return scores.fitness, scores.descriptors, {
-            "episodes": episodes, SCORED_ENVS: jnp.full((n,), cfg.num_envs, jnp.int32)}
+        keys = jax.random.split(key, n)
+        # An iteration's batch divides the device count (make_evolution checks); the
+        # initial population and the grid need not, and are padded with copies whose
+        # scores are dropped.
+        padded = pad_to_multiple((genotypes, keys), n, mesh.size)
+        return jax.tree.map(lambda x: x[:n], split(*padded))
+    return score_all
 
+
+def _make_rescore(cfg: EvolveConfig, score_elites_again: Callable) -> Callable:
     def rescore(repertoire: MapElitesRepertoire, key):
         """Score every elite again on fresh envs; its fitness becomes the env-weighted mean
         of all its scores. Cells, descriptors and genotypes stay. Empty cells are scored
@@ -163,7 +148,10 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
         extra = {**repertoire.extra_scores,
                  SCORED_ENVS: scored.reshape(repertoire.extra_scores[SCORED_ENVS].shape)}
         return repertoire.replace(fitnesses=fitnesses, extra_scores=extra), key
+    return rescore
 
+
+def _make_confirm(cfg: EvolveConfig, score_entrants_again: Callable) -> Callable:
     def confirm(repertoire: MapElitesRepertoire, fitnesses, descriptors, extra_scores,
                 genotypes: TeamParams, key):
         """Score again the offspring whose first score beats their cell's stored fitness
@@ -189,6 +177,55 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
                                               lambda _: (first, scored, descriptors), None)
         return (judged.reshape(fitnesses.shape), placed.astype(descriptors.dtype),
                 {**extra_scores, SCORED_ENVS: scored})
+    return confirm
+
+
+def _make_run_iterations(cfg: EvolveConfig, map_elites, rescore: Callable,
+                         everywhere) -> Callable:
+    """Up to `cfg.chunk_iterations` MAP-Elites iterations (`n` of them) in one program."""
+
+    @partial(jax.jit, donate_argnums=(0, 1), out_shardings=everywhere)
+    def run_iterations(repertoire, emitter_state, key, n, iteration):
+        metrics = {m: jnp.full((cfg.chunk_iterations,), jnp.nan) for m in METRIC_NAMES}
+
+        def body(i, carry):
+            repertoire, emitter_state, key, metrics = carry
+            (repertoire, emitter_state, key), m = map_elites.scan_update(
+                (repertoire, emitter_state, key), None
+            )
+            if cfg.rescore_every:
+                # By the run's own iteration count, so that chunking and resuming do not
+                # move the re-scorings.
+                due = (iteration + i + 1) % cfg.rescore_every == 0
+                repertoire, key = jax.lax.cond(due, rescore, lambda r, k: (r, k),
+                                               repertoire, key)
+                m = default_qd_metrics(repertoire, QD_OFFSET)
+            metrics = {k: v.at[i].set(m[k]) for k, v in metrics.items()}
+            return repertoire, emitter_state, key, metrics
+
+        return jax.lax.fori_loop(0, n, body, (repertoire, emitter_state, key, metrics))
+    return run_iterations
+
+
+def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
+    team_env = TeamEnv(cfg.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
+
+    score_offspring = _each_genotype(
+        lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs), mesh)
+    score_elites_again = _each_genotype(
+        lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs), mesh)
+    score_entrants_again = _each_genotype(
+        lambda p, k: score_team_again(team_env, nets, p, k, cfg.confirm_envs), mesh)
+
+    def scoring_function(genotypes: TeamParams, key):
+        n = jax.tree.leaves(genotypes)[0].shape[0]
+        scores, episodes = score_offspring(genotypes, key)
+        return scores.fitness, scores.descriptors, {
+            "episodes": episodes, SCORED_ENVS: jnp.full((n,), cfg.num_envs, jnp.int32)}
+
+    rescore = _make_rescore(cfg, score_elites_again)
+    confirm = _make_confirm(cfg, score_entrants_again)
 
     def init_repertoire(genotypes, fitnesses, descriptors, centroids, extra_scores):
         # QDax's MAPElites passes extra_scores positionally, where MapElitesRepertoire.init
@@ -215,26 +252,7 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     def init(population: TeamParams, key):
         return map_elites.init(population, centroids, key)
 
-    @partial(jax.jit, donate_argnums=(0, 1), out_shardings=everywhere)
-    def run_iterations(repertoire, emitter_state, key, n, iteration):
-        metrics = {m: jnp.full((cfg.chunk_iterations,), jnp.nan) for m in METRIC_NAMES}
-
-        def body(i, carry):
-            repertoire, emitter_state, key, metrics = carry
-            (repertoire, emitter_state, key), m = map_elites.scan_update(
-                (repertoire, emitter_state, key), None
-            )
-            if cfg.rescore_every:
-                # By the run's own iteration count, so that chunking and resuming do not
-                # move the re-scorings.
-                due = (iteration + i + 1) % cfg.rescore_every == 0
-                repertoire, key = jax.lax.cond(due, rescore, lambda r, k: (r, k),
-                                               repertoire, key)
-                m = default_qd_metrics(repertoire, QD_OFFSET)
-            metrics = {k: v.at[i].set(m[k]) for k, v in metrics.items()}
-            return repertoire, emitter_state, key, metrics
-
-        return jax.lax.fori_loop(0, n, body, (repertoire, emitter_state, key, metrics))
+    run_iterations = _make_run_iterations(cfg, map_elites, rescore, everywhere)
 
     return Evolution(team_env, nets, mesh, init, run_iterations,
                      jax.jit(scoring_function, out_shardings=everywhere),

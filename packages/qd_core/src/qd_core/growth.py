@@ -278,98 +278,96 @@ def starting_teams(refs: Sequence[str]):
     return teams, network, labels, first.spec.scenario
 
 
-def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
-               on_progress: Callable[[GrowthProgress], None] = lambda p: None,
-               seed_progress: Optional[Callable] = None,
-               evolve_progress: Optional[Callable] = None) -> dict:
-    """Run (or with `resume`, continue) growth into `out`, which must exist. Returns a
-    summary: rounds run, why it stopped, the run's repertoire path."""
-    from qd_core.shaping import SEEDS_FILE, run_seeds
+class _Growth:
+    """One growth process: its config, the stages of a round, and `grow_state.json`, which
+    records each finished stage so that a killed run continues where it was."""
 
-    out = Path(out)
-    if resume:
-        state = _read_state(out)
-        cfg = GrowthConfig.from_dict(state["config"])
-    cfg.validate()
-    initial, network, labels, scenario = starting_teams(cfg.init_policies)
-    cfg = replace(cfg, evolve=replace(cfg.evolve, scenario=scenario, network=network))
-    if not resume:
-        state = {"config": cfg.to_dict(), "finished": [], "elapsed_s": 0.0, "stopped": None}
-        _write_state(out, state)
-    finished = {tuple(x) for x in state["finished"]}
-    start = time.perf_counter()
-    base_elapsed = float(state["elapsed_s"])
+    def __init__(self, cfg: GrowthConfig, out: Path, resume: bool,
+                 on_progress: Callable[[GrowthProgress], None],
+                 seed_progress: Optional[Callable], evolve_progress: Optional[Callable]):
+        self.out = out
+        if resume:
+            self.state = _read_state(out)
+            cfg = GrowthConfig.from_dict(self.state["config"])
+        cfg.validate()
+        self.initial, self.network, self.labels, self.scenario = starting_teams(
+            cfg.init_policies)
+        self.cfg = replace(cfg, evolve=replace(cfg.evolve, scenario=self.scenario,
+                                               network=self.network))
+        if not resume:
+            self.state = {"config": self.cfg.to_dict(), "finished": [], "elapsed_s": 0.0,
+                          "stopped": None}
+            _write_state(out, self.state)
+        self.finished = {tuple(x) for x in self.state["finished"]}
+        self.start, self.base_elapsed = time.perf_counter(), float(self.state["elapsed_s"])
+        self.on_progress = on_progress
+        self.seed_progress = seed_progress or (lambda p: None)
+        self.evolve_progress = evolve_progress or (lambda p: None)
 
-    def elapsed() -> float:
-        return base_elapsed + time.perf_counter() - start
+    def elapsed(self) -> float:
+        return self.base_elapsed + time.perf_counter() - self.start
 
-    def done(r: int, stage: str) -> None:
-        finished.add((r, stage))
-        state["finished"] = sorted([list(x) for x in finished])
-        state["elapsed_s"] = round(elapsed(), 3)
-        _write_state(out, state)
+    def done(self, r: int, stage: str) -> None:
+        self.finished.add((r, stage))
+        self.state["finished"] = sorted([list(x) for x in self.finished])
+        self.state["elapsed_s"] = round(self.elapsed(), 3)
+        _write_state(self.out, self.state)
 
-    def report(r: int, stage: str, message: str) -> None:
-        on_progress(GrowthProgress(r, cfg.rounds, stage, message, elapsed()))
+    def report(self, r: int, stage: str, message: str) -> None:
+        self.on_progress(GrowthProgress(r, self.cfg.rounds, stage, message, self.elapsed()))
 
-    stopped = "rounds"
-    for r in range(cfg.rounds):
-        rdir = round_dir(out, r)
-        if (r, "evolve") in finished:
-            continue
-        if (r, "place") not in finished and cfg.budget_minutes and \
-                elapsed() + _longest_round(state) > 60 * cfg.budget_minutes:
-            stopped = "budget"
-            break
-        rdir.mkdir(parents=True, exist_ok=True)
-        teams, team_labels, stored = _round_teams(out, r, initial, labels)
-        if (r, "place") not in finished:
-            report(r, "place", f"placing {len(teams)} teams on {cfg.placement_envs} fresh envs")
-            placed = place_teams(teams, team_labels, stored, scenario, network,
-                                 cfg.placement_envs, placement_key(cfg.seed, r))
-            targets = choose_targets(placed, _attempts(out, r), cfg.seeds_per_round,
-                                     cfg.strong_win_rate, cfg.max_attempts, cfg.reach)
-            atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS,
-                             [asdict(p) for p in placed])
-            atomic_write_csv(rdir / TARGETS_FILE, TARGET_COLUMNS, [dict(
-                seed=i, target_cell=t.cell, attempt=t.attempt, start=t.start.label,
-                start_played_cell=t.start.played_cell, start_win_rate=t.start.win_rate,
-                target_movement_share=round(t.movement_share, 4),
-                target_ally_spread=round(t.ally_spread, 4)) for i, t in enumerate(targets)])
-            strong = sum(t.win_rate >= cfg.strong_win_rate for t in played_view(placed).values())
-            done(r, "place")
-            report(r, "place", f"{strong} strong cells where the teams play; "
-                               f"{len(targets)} targets: "
-                               + (", ".join(f"cell {t.cell} from {t.start.label}"
-                                            for t in targets) or "none"))
-        rows = _read_csv(rdir / TARGETS_FILE)
-        if not rows:
-            stopped = "no target left"
-            break
-        seeds_dir = rdir / "seeds"
-        if (r, "shape") not in finished and (seeds_dir / SEEDS_FILE).is_file():
-            done(r, "shape")  # killed after its last file, before the state said so
-        if (r, "shape") not in finished:
-            if seeds_dir.exists():
-                shutil.rmtree(seeds_dir)  # an unfinished stage: trained again from its start
-            seeds_dir.mkdir()
-            by_label = dict(zip(team_labels, teams))
-            report(r, "shape", f"training {len(rows)} seeds at once, "
-                               f"{cfg.seeds.train.total_steps:,} env steps each")
-            seeds_cfg = replace(
-                cfg.seeds, init_policy=cfg.init_policies[0],
-                targets=tuple(float(x["target_movement_share"]) for x in rows),
-                spread_targets=tuple(float(x["target_ally_spread"]) for x in rows),
-                train=replace(cfg.seeds.train, seed=cfg.seed * 1000 + r))
-            run_seeds(seeds_cfg, seeds_dir, seed_progress or (lambda p: None),
-                      starts=[by_label[x["start"]] for x in rows],
-                      start_labels=[x["start"] for x in rows])
-            done(r, "shape")
-            seeds = _read_csv(seeds_dir / SEEDS_FILE)
-            report(r, "shape", "; ".join(
-                f"seed {x['seed']} -> ({float(x['movement_share']):.2f}, "
-                f"{float(x['ally_spread']):.2f}) {100 * float(x['test_win_rate']):.0f}%"
-                for x in seeds))
+    def out_of_budget(self, r: int) -> bool:
+        minutes = self.cfg.budget_minutes
+        return ((r, "place") not in self.finished and bool(minutes)
+                and self.elapsed() + _longest_round(self.state) > 60 * minutes)
+
+    def place(self, r: int, rdir: Path, teams, team_labels, stored) -> None:
+        cfg = self.cfg
+        self.report(r, "place", f"placing {len(teams)} teams on {cfg.placement_envs} fresh envs")
+        placed = place_teams(teams, team_labels, stored, self.scenario, self.network,
+                             cfg.placement_envs, placement_key(cfg.seed, r))
+        targets = choose_targets(placed, _attempts(self.out, r), cfg.seeds_per_round,
+                                 cfg.strong_win_rate, cfg.max_attempts, cfg.reach)
+        atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
+        atomic_write_csv(rdir / TARGETS_FILE, TARGET_COLUMNS, [dict(
+            seed=i, target_cell=t.cell, attempt=t.attempt, start=t.start.label,
+            start_played_cell=t.start.played_cell, start_win_rate=t.start.win_rate,
+            target_movement_share=round(t.movement_share, 4),
+            target_ally_spread=round(t.ally_spread, 4)) for i, t in enumerate(targets)])
+        strong = sum(t.win_rate >= cfg.strong_win_rate for t in played_view(placed).values())
+        self.done(r, "place")
+        self.report(r, "place", f"{strong} strong cells where the teams play; "
+                                f"{len(targets)} targets: "
+                                + (", ".join(f"cell {t.cell} from {t.start.label}"
+                                             for t in targets) or "none"))
+
+    def shape(self, r: int, seeds_dir: Path, rows: list[dict], teams, team_labels) -> None:
+        from qd_core.shaping import SEEDS_FILE, run_seeds
+
+        cfg = self.cfg
+        if seeds_dir.exists():
+            shutil.rmtree(seeds_dir)  # an unfinished stage: trained again from its start
+        seeds_dir.mkdir()
+        by_label = dict(zip(team_labels, teams))
+        self.report(r, "shape", f"training {len(rows)} seeds at once, "
+                                f"{cfg.seeds.train.total_steps:,} env steps each")
+        seeds_cfg = replace(
+            cfg.seeds, init_policy=cfg.init_policies[0],
+            targets=tuple(float(x["target_movement_share"]) for x in rows),
+            spread_targets=tuple(float(x["target_ally_spread"]) for x in rows),
+            train=replace(cfg.seeds.train, seed=cfg.seed * 1000 + r))
+        run_seeds(seeds_cfg, seeds_dir, self.seed_progress,
+                  starts=[by_label[x["start"]] for x in rows],
+                  start_labels=[x["start"] for x in rows])
+        self.done(r, "shape")
+        seeds = _read_csv(seeds_dir / SEEDS_FILE)
+        self.report(r, "shape", "; ".join(
+            f"seed {x['seed']} -> ({float(x['movement_share']):.2f}, "
+            f"{float(x['ally_spread']):.2f}) {100 * float(x['test_win_rate']):.0f}%"
+            for x in seeds))
+
+    def evolve(self, r: int, rdir: Path, seeds_dir: Path, teams, team_labels) -> None:
+        cfg, scenario, network = self.cfg, self.scenario, self.network
         seed_teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
         seed_labels = [f"round {r} seed {i}" for i in range(len(seed_teams))]
         if not (rdir / SEED_PLACEMENT_FILE).is_file():
@@ -382,41 +380,85 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
         population, population_labels = _round_population(
             rdir, list(teams) + seed_teams, team_labels + seed_labels)
         evolve_dir = rdir / "evolve"
-        evolve_cfg = cfg.evolve_config(r, TeamEnv(scenario).spec.max_steps)
-        continuing = (evolve_dir / RUN_STATE_FILE).is_file()
-        if continuing:
-            try:
-                read_run_state_info(evolve_dir / RUN_STATE_FILE)
-            except RepertoireError:
-                continuing = False  # no state written yet that can be read: start it again
+        continuing = _evolve_stage_can_continue(evolve_dir)
         if not continuing and evolve_dir.exists():
             shutil.rmtree(evolve_dir)
         evolve_dir.mkdir(exist_ok=True)
         kept_seeds = sum(label in seed_labels for label in population_labels)
-        report(r, "evolve", f"MAP-Elites from {len(population)} teams, one per cell where "
-                            f"they play ({kept_seeds} of the {len(seed_teams)} seeds), "
-                            f"{cfg.evolve_iterations:,} iterations")
-        summary = run_evolution(evolve_cfg, evolve_dir, seeds=population,
-                                seed_refs=population_labels,
-                                on_progress=evolve_progress or (lambda p: None),
-                                resume=continuing)
-        state.setdefault("round_ended_s", {})[str(r)] = round(elapsed(), 3)
-        done(r, "evolve")
+        self.report(r, "evolve", f"MAP-Elites from {len(population)} teams, one per cell "
+                                 f"where they play ({kept_seeds} of the {len(seed_teams)} "
+                                 f"seeds), {cfg.evolve_iterations:,} iterations")
+        summary = run_evolution(cfg.evolve_config(r, TeamEnv(scenario).spec.max_steps),
+                                evolve_dir, seeds=population, seed_refs=population_labels,
+                                on_progress=self.evolve_progress, resume=continuing)
+        self.state.setdefault("round_ended_s", {})[str(r)] = round(self.elapsed(), 3)
+        self.done(r, "evolve")
         (evolve_dir / RUN_STATE_FILE).unlink(missing_ok=True)  # the round is complete
         final = summary["final"]
-        report(r, "evolve", f"coverage {final['coverage']:.0f}%, max fitness "
-                            f"{final['max_fitness']:.3f}")
-    last = max((x for x, stage in finished if stage == "evolve"), default=None)
+        self.report(r, "evolve", f"coverage {final['coverage']:.0f}%, max fitness "
+                                 f"{final['max_fitness']:.3f}")
+
+    def round(self, r: int) -> Optional[str]:
+        """Run what is left of round `r`; why the run stops here, or None to go on."""
+        from qd_core.shaping import SEEDS_FILE
+
+        if (r, "evolve") in self.finished:
+            return None
+        if self.out_of_budget(r):
+            return "budget"
+        rdir = round_dir(self.out, r)
+        rdir.mkdir(parents=True, exist_ok=True)
+        teams, team_labels, stored = _round_teams(self.out, r, self.initial, self.labels)
+        if (r, "place") not in self.finished:
+            self.place(r, rdir, teams, team_labels, stored)
+        rows = _read_csv(rdir / TARGETS_FILE)
+        if not rows:
+            return "no target left"
+        seeds_dir = rdir / "seeds"
+        if (r, "shape") not in self.finished and (seeds_dir / SEEDS_FILE).is_file():
+            self.done(r, "shape")  # killed after its last file, before the state said so
+        if (r, "shape") not in self.finished:
+            self.shape(r, seeds_dir, rows, teams, team_labels)
+        self.evolve(r, rdir, seeds_dir, teams, team_labels)
+        return None
+
+
+def _evolve_stage_can_continue(evolve_dir: Path) -> bool:
+    """Whether a round's MAP-Elites left a run state that can be read (else it starts again)."""
+    if not (evolve_dir / RUN_STATE_FILE).is_file():
+        return False
+    try:
+        read_run_state_info(evolve_dir / RUN_STATE_FILE)
+    except RepertoireError:
+        return False
+    return True
+
+
+def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
+               on_progress: Callable[[GrowthProgress], None] = lambda p: None,
+               seed_progress: Optional[Callable] = None,
+               evolve_progress: Optional[Callable] = None) -> dict:
+    """Run (or with `resume`, continue) growth into `out`, which must exist. Returns a
+    summary: rounds run, why it stopped, the run's repertoire path."""
+    out = Path(out)
+    run = _Growth(cfg, out, resume, on_progress, seed_progress, evolve_progress)
+    stopped = "rounds"
+    for r in range(run.cfg.rounds):
+        if (why := run.round(r)) is not None:
+            stopped = why
+            break
+    last = max((x for x, stage in run.finished if stage == "evolve"), default=None)
     if last is None:
         raise RepertoireError("the budget ended before the first round finished; raise "
                               "--budget-minutes")
-    _finish(out, cfg, last, network, labels, initial)
-    state["stopped"] = stopped
-    state["elapsed_s"] = round(elapsed(), 3)
-    _write_state(out, state)
-    report(last, "done", f"{last + 1} rounds ({stopped}); repertoire in {out / REPERTOIRE_FILE}")
+    _finish(out, run.cfg, last, run.network, run.labels, run.initial)
+    run.state["stopped"] = stopped
+    run.state["elapsed_s"] = round(run.elapsed(), 3)
+    _write_state(out, run.state)
+    run.report(last, "done", f"{last + 1} rounds ({stopped}); repertoire in "
+                             f"{out / REPERTOIRE_FILE}")
     return dict(rounds=last + 1, stopped=stopped, repertoire=str(out / REPERTOIRE_FILE),
-                elapsed_s=state["elapsed_s"])
+                elapsed_s=run.state["elapsed_s"])
 
 
 def _finish(out: Path, cfg: GrowthConfig, last: int, network: NetworkConfig,

@@ -35,9 +35,12 @@ from qd_core.repertoire import (
 )
 from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint, policy_files
 from smax_runtime.devices import is_writer, to_mesh
-from smax_runtime.fileio import atomic_write_csv, atomic_write_text
+from smax_runtime.fileio import atomic_write_csv
 from qmix_rl.config import NetworkConfig
 from smax_runtime.memory import release_free_memory
+from smax_runtime.runloop import (
+    ChunkSchedule, RateMeter, fallback_advice, load_for_resume, run_chunks, write_run_config,
+)
 from qmix_rl.networks import TeamParams
 
 CONFIG_FILE = "config.json"
@@ -90,13 +93,109 @@ def write_metrics(out: Path, rows: list[dict]) -> None:
 
 
 def _fallback(out: Path) -> str:
-    """What is left to use when the run state cannot be: the last repertoire, if intact."""
-    try:
-        load_repertoire(out)
-    except RepertoireError:
-        return "No intact repertoire is left in the run either; start again with --overwrite."
-    return (f"The repertoire of the last checkpoint, {out / REPERTOIRE_FILE}, is intact: "
-            f"re-evaluate or export its elites, or start the run again with --overwrite.")
+    return fallback_advice(lambda: load_repertoire(out), RepertoireError, "repertoire",
+                           "checkpoint", out / REPERTOIRE_FILE, "re-evaluate or export its elites")
+
+
+class _Evolution:
+    """One MAP-Elites process's state and files: the chunk, checkpoint and figures that the
+    run loop (smax_runtime.runloop) calls."""
+
+    def __init__(self, cfg: EvolveConfig, out: Path, mesh: Optional[Mesh]):
+        self.begin = time.perf_counter()
+        self.cfg, self.out, self.writer = cfg, out, is_writer()
+        self.ev = make_evolution(cfg, mesh)
+        self.spec = self.ev.team_env.spec
+        cfg.validate(self.spec.max_steps)
+        self.per_iteration = cfg.env_steps_per_iteration(self.spec.max_steps)
+        self.total = cfg.total_iterations(self.spec.max_steps)
+
+    def resume(self) -> None:
+        ev, out = self.ev, self.out
+        key_shape = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape), x.dtype),
+                           jax.eval_shape(ev.nets.init, key_shape))
+        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, one, key_shape)
+        # Compiled before the state is loaded (see compile_chunks), and only if a chunk is
+        # left to run: resuming a complete run (as `qd run --resume` does) costs no compile.
+        if read_run_state_info(out / RUN_STATE_FILE)["iteration"] < self.total:
+            self.run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
+        template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
+        state, info = load_for_resume(lambda: load_run_state(out / RUN_STATE_FILE, template),
+                                      RepertoireError, lambda: _fallback(out))
+        state = to_mesh(state, ev.mesh)
+        self.repertoire, self.emitter_state, self.key = (
+            state[k] for k in ("repertoire", "emitter_state", "key"))
+        self.iteration, self.rows, self.wall_offset = (info["iteration"], info["metrics"],
+                                                       info["wall_time"])
+        self.seed_refs = info.get("seed_policies", [])
+        self._write_config()
+
+    def start(self, seeds: Sequence[TeamParams], seed_refs: Sequence[str]) -> None:
+        ev, cfg = self.ev, self.cfg
+        k_population, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
+        population = initial_population(ev.nets, cfg.random_init, seeds, k_population)
+        population, k_init, key = to_mesh((population, k_init, key), ev.mesh)
+        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, population, k_init)
+        self.run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key)
+        self.repertoire, self.emitter_state, m = ev.init(population, k_init)
+        self.key = key
+        release_free_memory()  # what compiling `init` freed
+        self.iteration, self.wall_offset = 0, 0.0
+        self.rows = [dict(iteration=0, env_steps=0, **{k: float(m[k]) for k in METRIC_NAMES},
+                          wall_time=round(time.perf_counter() - self.begin, 3))]
+        self.seed_refs = list(seed_refs)
+        self._write_config()
+        self.checkpoint()
+
+    def _write_config(self) -> None:
+        self.run_config = {"evolve": self.cfg.to_dict(), "seed_policies": list(self.seed_refs)}
+        write_run_config(self.out / CONFIG_FILE, self.run_config)
+
+    def wall(self) -> float:
+        return round(self.wall_offset + time.perf_counter() - self.begin, 3)
+
+    def advance(self, n: int) -> None:
+        self.repertoire, self.emitter_state, self.key, metrics = self.run_chunk(
+            self.repertoire, self.emitter_state, self.key, n, self.iteration)
+        metrics = {k: np.asarray(v)[:n] for k, v in metrics.items()}
+        now = self.wall()
+        for i in range(n):
+            it = self.iteration + i + 1
+            self.rows.append(dict(iteration=it, env_steps=it * self.per_iteration,
+                                  **{k: float(metrics[k][i]) for k in METRIC_NAMES},
+                                  wall_time=now))
+        self.iteration += n
+
+    def checkpoint(self) -> None:
+        if not self.writer:
+            return
+        save_run_state(self.out / RUN_STATE_FILE,
+                       {"repertoire": self.repertoire, "emitter_state": self.emitter_state,
+                        "key": self.key},
+                       {"iteration": self.iteration, "metrics": self.rows,
+                        "wall_time": self.wall(), "seed_policies": list(self.seed_refs)})
+        save_repertoire(self.out / REPERTOIRE_FILE, self.repertoire, self.spec,
+                        self.cfg.network, self.run_config)
+        write_metrics(self.out, self.rows)
+
+    def figures(self) -> None:
+        if not self.writer:
+            return
+        title = f"MAP-Elites on {self.cfg.scenario}"
+        plot_heatmap(self.out / "heatmap.png", np.asarray(self.repertoire.fitnesses),
+                     f"{title}: fitness of the elites, iteration {self.iteration}")
+        plot_curves(self.out / "curves.png", self.rows, title)
+
+    def at_checkpoint(self, done: int) -> None:
+        self.checkpoint()
+        self.figures()
+
+    def progress(self, due: bool, rate: float) -> EvolveProgress:
+        last, it, per = self.rows[-1], self.iteration, self.per_iteration
+        return EvolveProgress(it, self.total, it * per, self.total * per, rate,
+                              last["coverage"], last["max_fitness"], last["qd_score"],
+                              due and self.writer)
 
 
 def run_evolution(
@@ -112,102 +211,27 @@ def run_evolution(
     (default: every local device). Returns a summary dict. Raises KeyboardInterrupt
     through, with the last checkpoint intact."""
     out = Path(out)
-    start = time.perf_counter()
     cfg = cfg.resolved()  # config.json records what "auto" meant here
-    ev = make_evolution(cfg, mesh)
-    spec = ev.team_env.spec
-    cfg.validate(spec.max_steps)
-    per_iteration = cfg.env_steps_per_iteration(spec.max_steps)
-    total = cfg.total_iterations(spec.max_steps)
-    key_shape = jax.eval_shape(lambda: jax.random.PRNGKey(0))
-
+    run = _Evolution(cfg, out, mesh)
     if resume:
-        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape), x.dtype),
-                           jax.eval_shape(ev.nets.init, key_shape))
-        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, one, key_shape)
-        # Compiled before the state is loaded (see compile_chunks), and only if a chunk is
-        # left to run: resuming a complete run (as `qd run --resume` does) costs no compile.
-        if read_run_state_info(out / RUN_STATE_FILE)["iteration"] < total:
-            run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key_shape)
-        template = {"repertoire": repertoire_t, "emitter_state": emitter_t, "key": key_shape}
-        try:
-            state, info = load_run_state(out / RUN_STATE_FILE, template)
-        except RepertoireError as e:
-            raise RepertoireError(f"cannot resume: {e}. {_fallback(out)}") from None
-        state = to_mesh(state, ev.mesh)
-        repertoire, emitter_state, key = (state[k] for k in ("repertoire", "emitter_state", "key"))
-        iteration, rows, wall_offset = info["iteration"], info["metrics"], info["wall_time"]
-        seed_refs = info.get("seed_policies", [])
+        run.resume()
     else:
-        k_population, k_init, key = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
-        population = initial_population(ev.nets, cfg.random_init, seeds, k_population)
-        population, k_init, key = to_mesh((population, k_init, key), ev.mesh)
-        repertoire_t, emitter_t, _ = jax.eval_shape(ev.init, population, k_init)
-        run_chunk = compile_chunks(ev, repertoire_t, emitter_t, key)
-        repertoire, emitter_state, m = ev.init(population, k_init)
-        release_free_memory()  # what compiling `init` freed
-        iteration, wall_offset = 0, 0.0
-        rows = [dict(iteration=0, env_steps=0, **{k: float(m[k]) for k in METRIC_NAMES},
-                     wall_time=round(time.perf_counter() - start, 3))]
-    run_config = {"evolve": cfg.to_dict(), "seed_policies": list(seed_refs)}
-    writer = is_writer()
-    if writer:
-        atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
+        run.start(seeds, seed_refs)
+    write_metrics(out, run.rows)
+    meter = RateMeter(run.iteration, run.per_iteration)
+    schedule = ChunkSchedule(run.total, cfg.checkpoint_every, cfg.chunk_iterations)
 
-    def wall() -> float:
-        return round(wall_offset + time.perf_counter() - start, 3)
+    def after_chunk(done: int, due: bool) -> None:
+        if not due:
+            write_metrics(out, run.rows)
+        on_progress(run.progress(due, meter.rate(done)))
 
-    def checkpoint() -> None:
-        if not writer:
-            return
-        save_run_state(out / RUN_STATE_FILE,
-                       {"repertoire": repertoire, "emitter_state": emitter_state, "key": key},
-                       {"iteration": iteration, "metrics": rows, "wall_time": wall(),
-                        "seed_policies": list(seed_refs)})
-        save_repertoire(out / REPERTOIRE_FILE, repertoire, spec, cfg.network, run_config)
-        write_metrics(out, rows)
-
-    title = f"MAP-Elites on {cfg.scenario}"
-
-    def figures() -> None:
-        if not writer:
-            return
-        plot_heatmap(out / "heatmap.png", np.asarray(repertoire.fitnesses),
-                     f"{title}: fitness of the elites, iteration {iteration}")
-        plot_curves(out / "curves.png", rows, title)
-
-    if not resume:
-        checkpoint()
-    write_metrics(out, rows)
-    started_at, start_iteration = time.perf_counter(), iteration
-    while iteration < total:
-        next_checkpoint = (iteration // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-        n = min(cfg.chunk_iterations, next_checkpoint - iteration, total - iteration)
-        repertoire, emitter_state, key, metrics = run_chunk(repertoire, emitter_state, key, n,
-                                                             iteration)
-        metrics = {k: np.asarray(v)[:n] for k, v in metrics.items()}
-        now = wall()
-        for i in range(n):
-            it = iteration + i + 1
-            rows.append(dict(iteration=it, env_steps=it * per_iteration,
-                             **{k: float(metrics[k][i]) for k in METRIC_NAMES}, wall_time=now))
-        iteration += n
-        due = iteration % cfg.checkpoint_every == 0 or iteration == total
-        if due:
-            checkpoint()
-            figures()
-        else:
-            write_metrics(out, rows)
-        t = time.perf_counter()
-        rate = (iteration - start_iteration) * per_iteration / max(t - started_at, 1e-9)
-        last = rows[-1]
-        on_progress(EvolveProgress(iteration, total, iteration * per_iteration,
-                                   total * per_iteration, rate, last["coverage"],
-                                   last["max_fitness"], last["qd_score"], due and writer))
-    if writer and not (out / "heatmap.png").exists():
-        figures()  # a run that needed no chunk (resumed when already complete)
-    return dict(iteration=iteration, env_steps=iteration * per_iteration, wall_time=wall(),
-                final=rows[-1], repertoire=str(out / REPERTOIRE_FILE))
+    run_chunks(schedule, run.iteration, run.advance, run.at_checkpoint, after_chunk)
+    if run.writer and not (out / "heatmap.png").exists():
+        run.figures()  # a run that needed no chunk (resumed when already complete)
+    it = run.iteration
+    return dict(iteration=it, env_steps=it * run.per_iteration, wall_time=run.wall(),
+                final=run.rows[-1], repertoire=str(out / REPERTOIRE_FILE))
 
 
 __all__ = ["run_evolution", "load_seed_policies", "read_run_config", "EvolveProgress",

@@ -32,11 +32,14 @@ from qmix_rl.checkpoint import (
     save_state,
 )
 from smax_runtime.devices import is_writer, to_mesh
-from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv
 from qmix_rl.config import PretrainConfig
 from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from smax_runtime.memory import release_free_memory
+from smax_runtime.runloop import (
+    ChunkSchedule, RateMeter, fallback_advice, load_for_resume, run_chunks, write_run_config,
+)
 from qmix_rl.train import compile_updates, make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
@@ -115,13 +118,118 @@ def check_resumable(out: Path) -> Path:
 
 
 def _fallback(out: Path) -> str:
-    """What is left to use when the train state cannot be: the last good policy, if intact."""
-    try:
-        load_policy_checkpoint(Path(out) / POLICY_FILE)
-    except CheckpointError:
-        return "No intact policy is left in the run either; start again with --overwrite."
-    return (f"The policy of the last test, {Path(out) / POLICY_FILE}, is intact: use it "
-            f"(e.g. as --seed-policy), or start the run again with --overwrite.")
+    return fallback_advice(lambda: load_policy_checkpoint(Path(out) / POLICY_FILE),
+                           CheckpointError, "policy", "test", Path(out) / POLICY_FILE,
+                           "use it (e.g. as --seed-policy)")
+
+
+def _check_same_config(state_path: Path, cfg: PretrainConfig, out: Path) -> None:
+    info = read_state_info(state_path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
+    if info.get("config") != cfg.to_dict():
+        raise CheckpointError(
+            f"{str(state_path)!r} was written by another config than {out / CONFIG_FILE} "
+            f"holds; was config.json edited? Start a new run instead")
+
+
+class _Pretraining:
+    """One pretraining process's state and files: the step, test, checkpoint and train
+    state that the run loop (smax_runtime.runloop) calls at its chunks and boundaries."""
+
+    def __init__(self, cfg: PretrainConfig, out: Path, mesh: Optional[Mesh]):
+        self.cfg, self.out, self.writer = cfg, out, is_writer()
+        self.team_env = TeamEnv(cfg.scenario)
+        nets = TeamNetworks(self.team_env.spec, cfg.network, cfg.train_matmul_dtype)
+        self.trainer = make_pretrainer(cfg, self.team_env, nets, mesh)
+        self.k_init, self.k_test = jax.random.split(jax.random.PRNGKey(cfg.seed))
+        self.template = jax.eval_shape(self.trainer.init, self.k_init)
+        self.begin = time.perf_counter()
+        self.loss_sum, self.loss_n, self.chunk_loss = 0.0, 0, float("nan")
+        self.last_save = {"at": None, "took": 0.0}
+
+    def start(self, resume: bool) -> None:
+        cfg, out = self.cfg, self.out
+        if resume:
+            state_path = check_resumable(out)
+            _check_same_config(state_path, cfg, out)
+        self.run_updates = compile_updates(self.trainer, self.template)  # before the buffer
+        if resume:
+            state, info = load_for_resume(
+                lambda: load_state(state_path, self.template, TRAIN_STATE_FORMAT,
+                                   TRAIN_STATE_VERSION), CheckpointError, lambda: _fallback(out))
+            self.state = to_mesh(state, self.trainer.mesh)
+            self.rows, self.done, self.wall_offset = (info["rows"], info["done_updates"],
+                                                      info["wall_time"])
+        else:
+            write_run_config(out / CONFIG_FILE, cfg.to_dict())
+            self.state = self.trainer.init(to_mesh(self.k_init, self.trainer.mesh))
+            release_free_memory()  # what compiling `init` freed
+            self.rows, self.done, self.wall_offset = [], 0, 0.0
+            self.test(float("nan"))  # (no train state yet: resuming at 0 is starting over)
+            self.checkpoint()
+
+    def wall(self) -> float:
+        return round(self.wall_offset + time.perf_counter() - self.begin, 3)
+
+    def test(self, loss: float) -> None:
+        # Every test uses its own fixed key, independent of training, so that two policies
+        # tested at the same point face the same episodes.
+        test_key = to_mesh(jax.random.fold_in(self.k_test, len(self.rows)), self.trainer.mesh)
+        stats = self.trainer.test(self.state.params, test_key).stats
+        self.rows.append(dict(
+            env_steps=int(self.state.env_steps),
+            test_return=float(np.mean(stats.episode_return)),
+            test_win_rate=float(np.mean(stats.won)), loss=loss, wall_time=self.wall()))
+        write_learning_curve(self.out, self.rows)
+
+    def checkpoint(self) -> None:
+        if self.writer:
+            save_policy(self.out / POLICY_FILE, self.state.params, self.team_env.spec,
+                        self.cfg.network, self.cfg.to_dict(),
+                        extra={"env_steps": int(self.state.env_steps),
+                               "learning_curve": self.rows[-1:]})
+
+    def advance(self, n: int) -> None:
+        new_state, metrics = self.run_updates(self.state, n)
+        trained = int(metrics.trained_updates)
+        self.chunk_loss = float(metrics.loss_sum) / trained if trained else 0.0
+        if not math.isfinite(self.chunk_loss):
+            raise TrainingDiverged(
+                f"the QMIX loss became {self.chunk_loss} after {int(new_state.env_steps)} env "
+                f"steps; the last good policy is kept in {self.out / POLICY_FILE}. Try a lower "
+                f"--learning-rate.")
+        self.state, self.done = new_state, self.done + n
+        self.loss_sum += float(metrics.loss_sum)
+        self.loss_n += trained
+        self.checkpoint()
+
+    def at_test(self, done: int) -> None:
+        self.test(self.loss_sum / self.loss_n if self.loss_n else float("nan"))
+        self.loss_sum, self.loss_n = 0.0, 0
+        self.checkpoint()
+        if done < self.cfg.num_updates:
+            self.save_train_state()
+
+    def save_train_state(self) -> None:
+        # Only at tests: there the loss average restarts, so the state is all there is. The
+        # 2 GB replay buffer of the default size takes 2-11 s to write and sync, which
+        # would be 6 % of a CPU-sized run testing every 2 minutes: after the first save of
+        # this process, save only once the training since the last one is STATE_SAVE_GAP
+        # times what that save took (at most ~5 % of the time goes to saving).
+        now, last = time.perf_counter(), self.last_save
+        if not self.writer or (last["at"] is not None
+                               and now - last["at"] < STATE_SAVE_GAP * last["took"]):
+            return
+        save_state(self.out / TRAIN_STATE_FILE, self.state, TRAIN_STATE_FORMAT,
+                   TRAIN_STATE_VERSION,
+                   {"config": self.cfg.to_dict(), "rows": self.rows, "done_updates": self.done,
+                    "wall_time": self.wall()})
+        last["at"] = time.perf_counter()
+        last["took"] = last["at"] - now
+
+    def progress(self, total_steps: int, rate: float, resumed: bool = False) -> Progress:
+        last = self.rows[-1]
+        return Progress(int(self.state.env_steps), total_steps, rate, last["test_win_rate"],
+                        last["test_return"], None if resumed else self.chunk_loss, resumed)
 
 
 def run_pretraining(
@@ -140,130 +248,25 @@ def run_pretraining(
     cfg.validate()
     cfg = cfg.resolved()  # config.json and the checkpoint record what "auto" meant here
     out = Path(out)
-    team_env = TeamEnv(cfg.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
-    trainer = make_pretrainer(cfg, team_env, nets, mesh)
-    writer = is_writer()
-
-    key = jax.random.PRNGKey(cfg.seed)
-    k_init, k_test = jax.random.split(key)
-    start = time.perf_counter()
-    total_updates = cfg.num_updates
+    run = _Pretraining(cfg, out, mesh)
+    run.start(resume)
+    total_steps = cfg.num_updates * cfg.steps_per_update
+    if resume:
+        on_progress(run.progress(total_steps, 0.0, resumed=True))
     per_test = cfg.updates_per_test
-    per_chunk = max(1, per_test // max(1, progress_chunks_per_test))
-    template = jax.eval_shape(trainer.init, k_init)
-    if resume:
-        state_path = check_resumable(out)
-        info = read_state_info(state_path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION)
-        if info.get("config") != cfg.to_dict():
-            raise CheckpointError(
-                f"{str(state_path)!r} was written by another config than {out / CONFIG_FILE} "
-                f"holds; was config.json edited? Start a new run instead")
-    run_updates = compile_updates(trainer, template)  # before the replay buffer exists
-    if resume:
-        try:
-            state, info = load_state(state_path, template, TRAIN_STATE_FORMAT,
-                                     TRAIN_STATE_VERSION)
-        except CheckpointError as e:
-            raise CheckpointError(f"cannot resume: {e}. {_fallback(out)}") from None
-        state = to_mesh(state, trainer.mesh)
-        rows, done_updates, wall_offset = info["rows"], info["done_updates"], info["wall_time"]
-    else:
-        if writer:
-            atomic_write_text(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
-        state = trainer.init(to_mesh(k_init, trainer.mesh))
-        release_free_memory()  # what compiling `init` freed
-        rows, done_updates, wall_offset = [], 0, 0.0
-
-    def wall() -> float:
-        return round(wall_offset + time.perf_counter() - start, 3)
-
-    def test(env_steps: int, loss: float) -> dict:
-        # Every test uses its own fixed key, independent of training, so that two policies
-        # tested at the same point face the same episodes.
-        test_key = to_mesh(jax.random.fold_in(k_test, len(rows)), trainer.mesh)
-        stats = trainer.test(state.params, test_key).stats
-        row = dict(
-            env_steps=env_steps,
-            test_return=float(np.mean(stats.episode_return)),
-            test_win_rate=float(np.mean(stats.won)),
-            loss=loss,
-            wall_time=wall(),
-        )
-        rows.append(row)
-        write_learning_curve(out, rows)
-        return row
-
-    def checkpoint() -> None:
-        if not writer:
-            return
-        save_policy(
-            out / POLICY_FILE, state.params, team_env.spec, cfg.network, cfg.to_dict(),
-            extra={"env_steps": int(state.env_steps), "learning_curve": rows[-1:]},
-        )
-
-    last_save = {"at": None, "took": 0.0}
-
-    def save_train_state() -> None:
-        # Only at tests: there the loss average restarts, so the state is all there is. The
-        # 2 GB replay buffer of the default size takes 2-11 s to write and sync, which
-        # would be 6 % of a CPU-sized run testing every 2 minutes: after the first save of
-        # this process, save only once the training since the last one is STATE_SAVE_GAP
-        # times what that save took (at most ~5 % of the time goes to saving).
-        now = time.perf_counter()
-        if not writer or (last_save["at"] is not None
-                          and now - last_save["at"] < STATE_SAVE_GAP * last_save["took"]):
-            return
-        save_state(out / TRAIN_STATE_FILE, state, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION,
-                   {"config": cfg.to_dict(), "rows": rows, "done_updates": done_updates,
-                    "wall_time": wall()})
-        last_save["at"] = time.perf_counter()
-        last_save["took"] = last_save["at"] - now
-
-    if not resume:  # (no train state yet: resuming from step 0 would be starting over)
-        test(0, float("nan"))
-        checkpoint()
-    last_test = rows[-1]
-    total_steps = total_updates * cfg.steps_per_update
-    if resume:
-        on_progress(Progress(int(state.env_steps), total_steps, 0.0, last_test["test_win_rate"],
-                             last_test["test_return"], None, resumed=True))
-    loss_sum, loss_n = 0.0, 0
-    started_at, start_steps = time.perf_counter(), int(state.env_steps)
-    while done_updates < total_updates:
-        next_test = min(total_updates, (done_updates // per_test + 1) * per_test)
-        n = min(per_chunk, next_test - done_updates)
-        new_state, metrics = run_updates(state, n)
-        trained = int(metrics.trained_updates)
-        chunk_loss = float(metrics.loss_sum) / trained if trained else 0.0
-        if not math.isfinite(chunk_loss):
-            raise TrainingDiverged(
-                f"the QMIX loss became {chunk_loss} after {int(new_state.env_steps)} env steps; "
-                f"the last good policy is kept in {out / POLICY_FILE}. Try a lower "
-                f"--learning-rate."
-            )
-        state = new_state
-        done_updates += n
-        loss_sum += float(metrics.loss_sum)
-        loss_n += trained
-        checkpoint()
-        env_steps = int(state.env_steps)
-        if done_updates == next_test:
-            last_test = test(env_steps, loss_sum / loss_n if loss_n else float("nan"))
-            loss_sum, loss_n = 0.0, 0
-            checkpoint()
-            if done_updates < total_updates:
-                save_train_state()
-        now = time.perf_counter()
-        rate = (env_steps - start_steps) / max(now - started_at, 1e-9)
-        on_progress(Progress(env_steps, total_steps, rate, last_test["test_win_rate"],
-                             last_test["test_return"], chunk_loss))
-    if writer:
-        plot_learning_curve(out, rows, f"QMIX pretraining on {cfg.scenario}")
+    schedule = ChunkSchedule(cfg.num_updates, per_test,
+                             max(1, per_test // max(1, progress_chunks_per_test)))
+    meter = RateMeter(int(run.state.env_steps))
+    run_chunks(schedule, run.done, run.advance, run.at_test,
+               lambda done, _: on_progress(run.progress(
+                   total_steps, meter.rate(int(run.state.env_steps)))))
+    if run.writer:
+        plot_learning_curve(out, run.rows, f"QMIX pretraining on {cfg.scenario}")
         # The policy and curve are final; the state (GBs at the thesis size) has no use left.
         (out / TRAIN_STATE_FILE).unlink(missing_ok=True)
+    rows = run.rows
     return dict(
-        env_steps=int(state.env_steps), wall_time=wall(), final=rows[-1],
+        env_steps=int(run.state.env_steps), wall_time=run.wall(), final=rows[-1],
         mean_last3_win_rate=float(np.mean([r["test_win_rate"] for r in rows[-3:]])),
         policy=str(out / POLICY_FILE),
     )

@@ -84,6 +84,31 @@ def mean_pairwise_distance(positions: jax.Array, alive: jax.Array) -> tuple[jax.
     return jnp.sum(jnp.where(pair, dist, 0.0)) / jnp.maximum(pairs, 1), pairs > 0
 
 
+def _no_episodes(num_envs: int) -> EpisodeStats:
+    zeros = jnp.zeros((num_envs,))
+    return EpisodeStats(episode_return=zeros, won=jnp.zeros((num_envs,), bool),
+                        allies_alive=jnp.zeros((num_envs,)), length=zeros, move_actions=zeros,
+                        attack_actions=zeros, spread_sum=zeros, spread_steps=zeros)
+
+
+def _add_step(stats: EpisodeStats, alive_after_step, n_allies: int, active, ends_now, reward,
+              moved, attacked, spread, has_pair) -> EpisodeStats:
+    """The totals after one step: `active` envs were still in their first episode, `moved`
+    and `attacked` mark the alive allies' actions, `alive_after_step` the units after it."""
+    alive_after = jnp.sum(alive_after_step[:, :n_allies], axis=-1)
+    enemies_after = jnp.sum(alive_after_step[:, n_allies:], axis=-1)
+    return EpisodeStats(
+        episode_return=stats.episode_return + jnp.where(active, reward, 0.0),
+        won=jnp.where(ends_now, (enemies_after == 0) & (alive_after > 0), stats.won),
+        allies_alive=jnp.where(ends_now, alive_after, stats.allies_alive),
+        length=stats.length + active,
+        move_actions=stats.move_actions + jnp.sum(moved, axis=-1),
+        attack_actions=stats.attack_actions + jnp.sum(attacked, axis=-1),
+        spread_sum=stats.spread_sum + jnp.where(active & has_pair, spread, 0.0),
+        spread_steps=stats.spread_steps + (active & has_pair),
+    )
+
+
 def greedy_rollout(
     team_env: TeamEnv,
     nets: TeamNetworks,
@@ -100,17 +125,7 @@ def greedy_rollout(
     reset_keys, step_key = jax.random.split(key)
     obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(reset_keys, num_envs))
     hidden = nets.initial_hidden((num_envs,))
-    zeros = jnp.zeros((num_envs,))
-    stats = EpisodeStats(
-        episode_return=zeros,
-        won=jnp.zeros((num_envs,), bool),
-        allies_alive=jnp.zeros((num_envs,)),
-        length=zeros,
-        move_actions=zeros,
-        attack_actions=zeros,
-        spread_sum=zeros,
-        spread_steps=zeros,
-    )
+    stats = _no_episodes(num_envs)
     active = jnp.ones((num_envs,), bool)
     step_env = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=False))
 
@@ -130,18 +145,8 @@ def greedy_rollout(
             jax.random.split(step_key_t, num_envs), env_state, actions
         )
         ends_now = active & done
-        alive_after = jnp.sum(n_state.state.unit_alive[:, :n_allies], axis=-1)
-        enemies_after = jnp.sum(n_state.state.unit_alive[:, n_allies:], axis=-1)
-        stats = EpisodeStats(
-            episode_return=stats.episode_return + jnp.where(active, reward, 0.0),
-            won=jnp.where(ends_now, (enemies_after == 0) & (alive_after > 0), stats.won),
-            allies_alive=jnp.where(ends_now, alive_after, stats.allies_alive),
-            length=stats.length + active,
-            move_actions=stats.move_actions + jnp.sum(counted & is_move, axis=-1),
-            attack_actions=stats.attack_actions + jnp.sum(counted & is_attack, axis=-1),
-            spread_sum=stats.spread_sum + jnp.where(active & has_pair, spread, 0.0),
-            spread_steps=stats.spread_steps + (active & has_pair),
-        )
+        stats = _add_step(stats, n_state.state.unit_alive, n_allies, active, ends_now, reward,
+                          counted & is_move, counted & is_attack, spread, has_pair)
         out = {}
         if record.transitions:
             out["transitions"] = Transitions(

@@ -180,26 +180,11 @@ def episode_gradient_updates(
     return params, opt_state, losses, index
 
 
-def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
-                    mesh: Mesh | None = None) -> Pretrainer:
-    """The compiled pieces of a pretraining run on `mesh` (default: every local device).
-    Raises qmix_rl's DeviceError when the envs or minibatches do not split over it."""
-    cfg.validate()
-    mesh = make_mesh() if mesh is None else mesh
-    check_divides(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size)
-    # One device needs no placement: its programs stay the ones they were without a mesh.
-    everywhere = replicated(mesh) if mesh.size > 1 else None
-    tx = make_optimizer(cfg)
-    n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
+def _make_collect(team_env: TeamEnv, nets: TeamNetworks, mesh: Mesh, n_envs: int,
+                  n_steps: int) -> Callable:
+    """collect(params, envs, key, eps): `n_steps` epsilon-greedy steps of every env, as a
+    replay segment (batch-major), and the envs where they stopped."""
     step_envs = team_env.step_batch_auto_reset
-
-    def reset_envs(key) -> EnvCarry:
-        obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(key, n_envs))
-        # SMAX's reset yields some weakly typed leaves that a step makes strong; without
-        # this the second chunk of training would recompile.
-        env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
-        return split_along(EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
-                                    jnp.ones((n_envs,), bool)), mesh)
 
     def collect(params: TeamParams, envs: EnvCarry, key, eps) -> tuple[EnvCarry, Segment]:
         start_hidden = jnp.where(envs.first[:, None, None], 0.0, envs.hidden)
@@ -221,17 +206,14 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
         envs, fields = jax.lax.scan(step, split_along(envs, mesh), jax.random.split(key, n_steps))
         batch_major = {k: jnp.swapaxes(v, 0, 1) for k, v in fields.items()}
         return split_along(envs, mesh), Segment(**batch_major, hidden=start_hidden)
+    return collect
 
-    def init(key) -> TrainState:
-        k_params, k_env, k_seg, key = jax.random.split(key, 4)
-        params = nets.init(k_params)
-        envs = reset_envs(k_env)
-        _, example = collect(params, envs, k_seg, 1.0)
-        buffer = init_buffer(jax.tree.map(lambda x: x[0], example), cfg.buffer_size)
-        return TrainState(
-            params=params, target_params=params, opt_state=tx.init(params), buffer=buffer,
-            envs=envs, key=key, update=jnp.int32(0), env_steps=jnp.int32(0),
-        )
+
+def _make_one_update(cfg: PretrainConfig, nets: TeamNetworks, tx, mesh: Mesh,
+                     collect: Callable) -> Callable:
+    """one_update(ts, metrics): collect a segment, store it, and (once the buffer
+    allows) the gradient steps and the target update."""
+    n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
 
     def one_update(ts: TrainState, metrics: ChunkMetrics):
         key, k_collect, k_sample = jax.random.split(ts.key, 3)
@@ -266,6 +248,43 @@ def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
             trained_updates=metrics.trained_updates + can_learn,
         )
         return ts, metrics
+    return one_update
+
+
+def make_pretrainer(cfg: PretrainConfig, team_env: TeamEnv, nets: TeamNetworks,
+                    mesh: Mesh | None = None) -> Pretrainer:
+    """The compiled pieces of a pretraining run on `mesh` (default: every local device).
+    Raises qmix_rl's DeviceError when the envs or minibatches do not split over it."""
+    cfg.validate()
+    mesh = make_mesh() if mesh is None else mesh
+    check_divides(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size)
+    # One device needs no placement: its programs stay the ones they were without a mesh.
+    everywhere = replicated(mesh) if mesh.size > 1 else None
+    tx = make_optimizer(cfg)
+    n_envs, n_steps = cfg.num_envs, cfg.rollout_steps
+
+    def reset_envs(key) -> EnvCarry:
+        obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(key, n_envs))
+        # SMAX's reset yields some weakly typed leaves that a step makes strong; without
+        # this the second chunk of training would recompile.
+        env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
+        return split_along(EnvCarry(obs, world, avail, env_state, nets.initial_hidden((n_envs,)),
+                                    jnp.ones((n_envs,), bool)), mesh)
+
+    collect = _make_collect(team_env, nets, mesh, n_envs, n_steps)
+
+    def init(key) -> TrainState:
+        k_params, k_env, k_seg, key = jax.random.split(key, 4)
+        params = nets.init(k_params)
+        envs = reset_envs(k_env)
+        _, example = collect(params, envs, k_seg, 1.0)
+        buffer = init_buffer(jax.tree.map(lambda x: x[0], example), cfg.buffer_size)
+        return TrainState(
+            params=params, target_params=params, opt_state=tx.init(params), buffer=buffer,
+            envs=envs, key=key, update=jnp.int32(0), env_steps=jnp.int32(0),
+        )
+
+    one_update = _make_one_update(cfg, nets, tx, mesh, collect)
 
     # The state is donated: the replay buffer (GBs at the thesis size) is updated in place
     # instead of copied on every call. Callers must use the returned state only.
