@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated, List, Optional
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -24,81 +24,130 @@ _D, _E, _N = EvolveConfig(), EmitterConfig(), NetworkConfig()
 _FREE_ON_RESUME = ("total_steps", "resume", *DEVICE_OPTIONS)
 
 
+class EvolveOptions:
+    """The options of `qd evolve`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    scenario = Annotated[str, typer.Option(
+        help="SMAX scenario.")]
+    total_steps = Annotated[str, typer.Option(
+        help="Env steps (iterations x batch x envs x 100). On --resume, extends the run.")]
+    num_envs = Annotated[int, typer.Option(
+        help="Scoring envs per offspring, one episode each.")]
+    rescore_every = Annotated[int, typer.Option(
+        help=("Iterations between re-scorings of every elite on fresh envs, its fitness then "
+              "the mean of all its scores (0: never, as the thesis)."))]
+    rescore_envs = Annotated[int, typer.Option(
+        help="Fresh envs per elite at each re-scoring.")]
+    confirm_envs = Annotated[int, typer.Option(
+        help=("Fresh envs an offspring that would take a cell is scored on again before it is "
+              "added, judged on the mean of both scores (0: never, as the thesis)."))]
+    batch_size = Annotated[int, typer.Option(
+        help="Offspring per iteration (PG + head + Iso+LineDD).")]
+    pg_offspring = Annotated[int, typer.Option(
+        help="Offspring from the QMIX policy-gradient emitter.")]
+    pg_parents = Annotated[str, typer.Option(
+        help=("Elites the PG offspring are trained from: uniform (over the filled cells, as the"
+              " thesis) or frontier (cells at the edge of the region whose elites score at "
+              "least --frontier-fitness)."))]
+    frontier_fitness = Annotated[float, typer.Option(
+        help=("Fitness that marks a strong elite for --pg-parents frontier and --pg-aim "
+              "neighbours."))]
+    pg_aim = Annotated[str, typer.Option(
+        help=("What PG offspring are trained toward: return (as the thesis) or neighbours "
+              "(return plus the behaviour of a neighbouring cell whose elite scores below "
+              "--frontier-fitness and below the parent)."))]
+    aim_weight = Annotated[float, typer.Option(
+        help="Per-step weight of the movement-share term for --pg-aim neighbours.")]
+    aim_spread_weight = Annotated[float, typer.Option(
+        help="Per-step weight of the ally-spread term for --pg-aim neighbours.")]
+    head_offspring = Annotated[int, typer.Option(
+        help=("Offspring that differ from their parent only in the Q-head biases (one per "
+              "action), by --head-sigma noise."))]
+    head_sigma = Annotated[float, typer.Option(
+        help="Noise on the Q-head biases.")]
+    iso_sigma = Annotated[float, typer.Option(
+        help="Iso+LineDD isotropic noise.")]
+    line_sigma = Annotated[float, typer.Option(
+        help="Iso+LineDD line noise.")]
+    seed_policy = Annotated[List[str], typer.Option(
+        help=("Policy checkpoint (or builtin:<scenario>) put in the initial population; "
+              "repeatable."))]
+    random_init = Annotated[int, typer.Option(
+        help="Random genotypes in the initial population.")]
+    hidden_size = Annotated[Optional[int], typer.Option(
+        help=f"GRU hidden size; default the seed policy's, else {_N.hidden_size}.")]
+    mixer_embed_dim = Annotated[Optional[int], typer.Option(
+        help=f"Mixer embedding size; default the seed policy's, else "
+                   f"{_N.mixer_embed_dim}.")]
+    mixer_hypernet_hidden = Annotated[Optional[int], typer.Option(
+        help=f"Mixer hypernetwork hidden size; default the seed policy's, else "
+                   f"{_N.mixer_hypernet_hidden}.")]
+    gradient_steps = Annotated[int, typer.Option(
+        help="QMIX gradient steps per PG offspring.")]
+    minibatch_episodes = Annotated[int, typer.Option(
+        help="Episodes per PG minibatch.")]
+    buffer_episodes = Annotated[int, typer.Option(
+        help="Replay capacity in episodes.")]
+    learning_rate = Annotated[float, typer.Option(
+        help="Adam learning rate of the PG emitter.")]
+    packing = Annotated[bool, typer.Option(
+        help=("Pack each PG minibatch's episodes back to back, skipping their padding (same "
+              "gradients; --no-packing for GPUs, where long lanes cost latency)."))]
+    matmul_dtype = Annotated[str, typer.Option(
+        help=("Input precision of the PG gradient steps' matmuls: float32, bfloat16 (faster on "
+              "CPUs with AVX512-BF16; scoring stays float32) or auto (as in qd pretrain, whose "
+              "default it is)."))]
+    seed = Annotated[int, typer.Option(
+        help="PRNG seed: same seed and options, same repertoire.")]
+    checkpoint_every = Annotated[int, typer.Option(
+        help="Iterations between resumable checkpoints.")]
+    chunk_iterations = Annotated[int, typer.Option(
+        help="Iterations per compiled call (progress).")]
+    out = Annotated[Path, typer.Option(
+        help="Run directory to write.")]
+    resume = Annotated[Optional[Path], typer.Option(
+        help="Continue the run in this directory.")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing --out.")]
+
+
 def evolve(
     ctx: typer.Context,
-    scenario: str = typer.Option(_D.scenario, help="SMAX scenario."),
-    total_steps: str = typer.Option(
-        format_count(_D.total_steps), help="Env steps (iterations x batch x envs x 100). On --resume, extends the run."),
-    num_envs: int = typer.Option(_D.num_envs, help="Scoring envs per offspring, one episode each."),
-    rescore_every: int = typer.Option(
-        _D.rescore_every, help="Iterations between re-scorings of every elite on fresh envs, its "
-                               "fitness then the mean of all its scores (0: never, as the thesis)."),
-    rescore_envs: int = typer.Option(_D.rescore_envs, help="Fresh envs per elite at each re-scoring."),
-    confirm_envs: int = typer.Option(
-        _D.confirm_envs, help="Fresh envs an offspring that would take a cell is scored on "
-                              "again before it is added, judged on the mean of both scores "
-                              "(0: never, as the thesis)."),
-    batch_size: int = typer.Option(
-        _E.batch_size, help="Offspring per iteration (PG + head + Iso+LineDD)."),
-    pg_offspring: int = typer.Option(
-        _E.pg_offspring, help="Offspring from the QMIX policy-gradient emitter."),
-    pg_parents: str = typer.Option(
-        _E.pg_parents, help="Elites the PG offspring are trained from: uniform (over the filled "
-                            "cells, as the thesis) or frontier (cells at the edge of the region "
-                            "whose elites score at least --frontier-fitness)."),
-    frontier_fitness: float = typer.Option(
-        _E.frontier_fitness, help="Fitness that marks a strong elite for --pg-parents frontier "
-                                  "and --pg-aim neighbours."),
-    pg_aim: str = typer.Option(
-        _E.pg_aim, help="What PG offspring are trained toward: return (as the thesis) or "
-                        "neighbours (return plus the behaviour of a neighbouring cell whose "
-                        "elite scores below --frontier-fitness and below the parent)."),
-    aim_weight: float = typer.Option(
-        _E.aim_weight, help="Per-step weight of the movement-share term for --pg-aim neighbours."),
-    aim_spread_weight: float = typer.Option(
-        _E.aim_spread_weight, help="Per-step weight of the ally-spread term for --pg-aim "
-                                   "neighbours."),
-    head_offspring: int = typer.Option(
-        _E.head_offspring, help="Offspring that differ from their parent only in the Q-head "
-                                "biases (one per action), by --head-sigma noise."),
-    head_sigma: float = typer.Option(_E.head_sigma, help="Noise on the Q-head biases."),
-    iso_sigma: float = typer.Option(_E.iso_sigma, help="Iso+LineDD isotropic noise."),
-    line_sigma: float = typer.Option(_E.line_sigma, help="Iso+LineDD line noise."),
-    seed_policy: List[str] = typer.Option(
-        [], help="Policy checkpoint (or builtin:<scenario>) put in the initial population; "
-                 "repeatable."),
-    random_init: int = typer.Option(
-        _D.random_init, help="Random genotypes in the initial population."),
-    hidden_size: Optional[int] = typer.Option(
-        None, help=f"GRU hidden size; default the seed policy's, else {_N.hidden_size}."),
-    mixer_embed_dim: Optional[int] = typer.Option(
-        None, help=f"Mixer embedding size; default the seed policy's, else "
-                   f"{_N.mixer_embed_dim}."),
-    mixer_hypernet_hidden: Optional[int] = typer.Option(
-        None, help=f"Mixer hypernetwork hidden size; default the seed policy's, else "
-                   f"{_N.mixer_hypernet_hidden}."),
-    gradient_steps: int = typer.Option(
-        _E.gradient_steps, help="QMIX gradient steps per PG offspring."),
-    minibatch_episodes: int = typer.Option(
-        _E.minibatch_episodes, help="Episodes per PG minibatch."),
-    buffer_episodes: int = typer.Option(_E.buffer_episodes, help="Replay capacity in episodes."),
-    learning_rate: float = typer.Option(
-        _E.learning_rate, help="Adam learning rate of the PG emitter."),
-    packing: bool = typer.Option(
-        bool(_E.pack_shares), help="Pack each PG minibatch's episodes back to back, skipping their padding "
-                   "(same gradients; --no-packing for GPUs, where long lanes cost latency)."),
-    matmul_dtype: str = typer.Option(
-        _E.train_matmul_dtype, help="Input precision of the PG gradient steps' matmuls: float32, "
-                        "bfloat16 (faster on CPUs with AVX512-BF16; scoring stays float32) or "
-                        "auto (as in qd pretrain, whose default it is)."),
-    seed: int = typer.Option(_D.seed, help="PRNG seed: same seed and options, same repertoire."),
-    checkpoint_every: int = typer.Option(
-        _D.checkpoint_every, help="Iterations between resumable checkpoints."),
-    chunk_iterations: int = typer.Option(
-        _D.chunk_iterations, help="Iterations per compiled call (progress)."),
-    out: Path = typer.Option(Path("runs/evolve"), help="Run directory to write."),
-    resume: Optional[Path] = typer.Option(None, help="Continue the run in this directory."),
-    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+    scenario: EvolveOptions.scenario = _D.scenario,
+    total_steps: EvolveOptions.total_steps = format_count(_D.total_steps),
+    num_envs: EvolveOptions.num_envs = _D.num_envs,
+    rescore_every: EvolveOptions.rescore_every = _D.rescore_every,
+    rescore_envs: EvolveOptions.rescore_envs = _D.rescore_envs,
+    confirm_envs: EvolveOptions.confirm_envs = _D.confirm_envs,
+    batch_size: EvolveOptions.batch_size = _E.batch_size,
+    pg_offspring: EvolveOptions.pg_offspring = _E.pg_offspring,
+    pg_parents: EvolveOptions.pg_parents = _E.pg_parents,
+    frontier_fitness: EvolveOptions.frontier_fitness = _E.frontier_fitness,
+    pg_aim: EvolveOptions.pg_aim = _E.pg_aim,
+    aim_weight: EvolveOptions.aim_weight = _E.aim_weight,
+    aim_spread_weight: EvolveOptions.aim_spread_weight = _E.aim_spread_weight,
+    head_offspring: EvolveOptions.head_offspring = _E.head_offspring,
+    head_sigma: EvolveOptions.head_sigma = _E.head_sigma,
+    iso_sigma: EvolveOptions.iso_sigma = _E.iso_sigma,
+    line_sigma: EvolveOptions.line_sigma = _E.line_sigma,
+    seed_policy: EvolveOptions.seed_policy = [],
+    random_init: EvolveOptions.random_init = _D.random_init,
+    hidden_size: EvolveOptions.hidden_size = None,
+    mixer_embed_dim: EvolveOptions.mixer_embed_dim = None,
+    mixer_hypernet_hidden: EvolveOptions.mixer_hypernet_hidden = None,
+    gradient_steps: EvolveOptions.gradient_steps = _E.gradient_steps,
+    minibatch_episodes: EvolveOptions.minibatch_episodes = _E.minibatch_episodes,
+    buffer_episodes: EvolveOptions.buffer_episodes = _E.buffer_episodes,
+    learning_rate: EvolveOptions.learning_rate = _E.learning_rate,
+    packing: EvolveOptions.packing = bool(_E.pack_shares),
+    matmul_dtype: EvolveOptions.matmul_dtype = _E.train_matmul_dtype,
+    seed: EvolveOptions.seed = _D.seed,
+    checkpoint_every: EvolveOptions.checkpoint_every = _D.checkpoint_every,
+    chunk_iterations: EvolveOptions.chunk_iterations = _D.chunk_iterations,
+    out: EvolveOptions.out = Path("runs/evolve"),
+    resume: EvolveOptions.resume = None,
+    overwrite: EvolveOptions.overwrite = False,
     devices: Optional[int] = devices_option(),
     coordinator: Optional[str] = coordinator_option(),
     num_processes: Optional[int] = num_processes_option(),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated, List, Optional
 
 import typer
 
@@ -13,32 +13,57 @@ from qd_core.config import GrowthConfig
 _D = GrowthConfig()
 
 
+class GrowOptions:
+    """The options of `qd grow`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    init_policy = Annotated[List[str], typer.Option(
+        help=("A starting team (checkpoint, builtin:<name>, or a `qd pretrain` / `qd seeds` "
+              "directory); repeatable."))]
+    rounds = Annotated[int, typer.Option(
+        help="Rounds of place -> target -> shape -> evolve.")]
+    budget_minutes = Annotated[float, typer.Option(
+        help=("Run time in minutes: a round starts only if the longest round so far still fits "
+              "(0: no budget, --rounds only)."))]
+    seeds_per_round = Annotated[int, typer.Option(
+        help="Target cells (one shaped seed each) per round.")]
+    seed_steps = Annotated[str, typer.Option(
+        help="Shaping env steps per seed.")]
+    iterations = Annotated[int, typer.Option(
+        help="MAP-Elites iterations per round.")]
+    placement_envs = Annotated[int, typer.Option(
+        help="Fresh envs each team is placed on per round.")]
+    strong_win_rate = Annotated[float, typer.Option(
+        help="Win rate that makes a placed team strong.")]
+    reach = Annotated[float, typer.Option(
+        help="How far a shaping target overshoots the target cell's centre (1: the centre).")]
+    max_attempts = Annotated[int, typer.Option(
+        help="Rounds a cell is aimed at, at most.")]
+    seed = Annotated[int, typer.Option(
+        help="PRNG seed: same seed and options, same files.")]
+    out = Annotated[Path, typer.Option(
+        help="Run directory to write.")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing --out.")]
+    resume = Annotated[Optional[Path], typer.Option(
+        help="Continue this killed or interrupted growth run (its options are kept).")]
+
+
 def grow(
-    init_policy: List[str] = typer.Option(
-        list(_D.init_policies), help="A starting team (checkpoint, builtin:<name>, or a "
-                                     "`qd pretrain` / `qd seeds` directory); repeatable."),
-    rounds: int = typer.Option(_D.rounds, help="Rounds of place -> target -> shape -> evolve."),
-    budget_minutes: float = typer.Option(
-        _D.budget_minutes, help="Run time in minutes: a round starts only if the longest "
-                                "round so far still fits (0: no budget, --rounds only)."),
-    seeds_per_round: int = typer.Option(_D.seeds_per_round,
-                                        help="Target cells (one shaped seed each) per round."),
-    seed_steps: str = typer.Option(format_count(_D.seeds.train.total_steps),
-                                   help="Shaping env steps per seed."),
-    iterations: int = typer.Option(_D.evolve_iterations,
-                                   help="MAP-Elites iterations per round."),
-    placement_envs: int = typer.Option(_D.placement_envs,
-                                       help="Fresh envs each team is placed on per round."),
-    strong_win_rate: float = typer.Option(_D.strong_win_rate,
-                                          help="Win rate that makes a placed team strong."),
-    reach: float = typer.Option(_D.reach, help="How far a shaping target overshoots the "
-                                               "target cell's centre (1: the centre)."),
-    max_attempts: int = typer.Option(_D.max_attempts, help="Rounds a cell is aimed at, at most."),
-    seed: int = typer.Option(_D.seed, help="PRNG seed: same seed and options, same files."),
-    out: Path = typer.Option(Path("runs/grow"), help="Run directory to write."),
-    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
-    resume: Optional[Path] = typer.Option(
-        None, help="Continue this killed or interrupted growth run (its options are kept)."),
+    init_policy: GrowOptions.init_policy = list(_D.init_policies),
+    rounds: GrowOptions.rounds = _D.rounds,
+    budget_minutes: GrowOptions.budget_minutes = _D.budget_minutes,
+    seeds_per_round: GrowOptions.seeds_per_round = _D.seeds_per_round,
+    seed_steps: GrowOptions.seed_steps = format_count(_D.seeds.train.total_steps),
+    iterations: GrowOptions.iterations = _D.evolve_iterations,
+    placement_envs: GrowOptions.placement_envs = _D.placement_envs,
+    strong_win_rate: GrowOptions.strong_win_rate = _D.strong_win_rate,
+    reach: GrowOptions.reach = _D.reach,
+    max_attempts: GrowOptions.max_attempts = _D.max_attempts,
+    seed: GrowOptions.seed = _D.seed,
+    out: GrowOptions.out = Path("runs/grow"),
+    overwrite: GrowOptions.overwrite = False,
+    resume: GrowOptions.resume = None,
 ) -> None:
     """Grow a repertoire from one strong team with no choice by hand: each round places every
     team where it plays, aims shaped copies of strong teams at the cells next to them, and

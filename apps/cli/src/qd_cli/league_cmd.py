@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated, List, Optional
 
 import typer
 
@@ -16,23 +16,44 @@ from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD, LeagueConfig
 _D = LeagueConfig()
 
 
+class LeagueOptions:
+    """The options of `qd league`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    run_dir = Annotated[Path, typer.Argument(
+        help="An evolve run directory.")]
+    threshold = Annotated[float, typer.Option(
+        help="Every elite with fitness above this plays.")]
+    top = Annotated[Optional[int], typer.Option(
+        help="Instead: the K best elites.")]
+    cells = Annotated[Optional[str], typer.Option(
+        help="Instead: these cells, e.g. 22,32.")]
+    policy = Annotated[List[str], typer.Option(
+        help=("Also a policy checkpoint (or builtin:<scenario>) of the same scenario and "
+              "network sizes; repeatable."))]
+    include_heuristic = Annotated[bool, typer.Option(
+        help="Also JaxMARL's heuristic team, on either side.")]
+    num_envs = Annotated[int, typer.Option(
+        help="Battles per ordered pair (same keys for every pair).")]
+    seed = Annotated[int, typer.Option(
+        help="PRNG seed of the battles.")]
+    pair_batch = Annotated[int, typer.Option(
+        help="Pairs vmapped together (memory vs speed).")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing league.csv.")]
+
+
 def league(
-    run_dir: Path = typer.Argument(..., help="An evolve run directory."),
-    threshold: float = typer.Option(
-        DEFAULT_FITNESS_THRESHOLD, help="Every elite with fitness above this plays."),
-    top: Optional[int] = typer.Option(None, help="Instead: the K best elites."),
-    cells: Optional[str] = typer.Option(None, help="Instead: these cells, e.g. 22,32."),
-    policy: List[str] = typer.Option(
-        [], help="Also a policy checkpoint (or builtin:<scenario>) of the same scenario and "
-                 "network sizes; repeatable."),
-    include_heuristic: bool = typer.Option(
-        False, help="Also JaxMARL's heuristic team, on either side."),
-    num_envs: int = typer.Option(_D.num_envs, help="Battles per ordered pair (same keys for "
-                                                   "every pair)."),
-    seed: int = typer.Option(_D.seed, help="PRNG seed of the battles."),
-    pair_batch: int = typer.Option(_D.pair_batch, help="Pairs vmapped together (memory vs "
-                                                       "speed)."),
-    overwrite: bool = typer.Option(False, help="Replace an existing league.csv."),
+    run_dir: LeagueOptions.run_dir,
+    threshold: LeagueOptions.threshold = DEFAULT_FITNESS_THRESHOLD,
+    top: LeagueOptions.top = None,
+    cells: LeagueOptions.cells = None,
+    policy: LeagueOptions.policy = [],
+    include_heuristic: LeagueOptions.include_heuristic = False,
+    num_envs: LeagueOptions.num_envs = _D.num_envs,
+    seed: LeagueOptions.seed = _D.seed,
+    pair_batch: LeagueOptions.pair_batch = _D.pair_batch,
+    overwrite: LeagueOptions.overwrite = False,
 ) -> None:
     """Every ordered pair of the chosen teams plays --num-envs battles, A as team 0 against B
     as team 1; writes RUN_DIR/league.csv (wins, losses, draws, win rate with its 95 %

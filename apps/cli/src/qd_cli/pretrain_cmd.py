@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -19,39 +19,68 @@ from qmix_rl.config import PretrainConfig
 _D = PretrainConfig()
 
 
+class PretrainOptions:
+    """The options of `qd pretrain`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    scenario = Annotated[str, typer.Option(
+        help="SMAX scenario.")]
+    total_steps = Annotated[str, typer.Option(
+        help="Env steps to train for (e.g. 2e6).")]
+    num_envs = Annotated[int, typer.Option(
+        help="Parallel training envs.")]
+    hidden_size = Annotated[int, typer.Option(
+        help="GRU hidden size of the agent network.")]
+    gradient_steps = Annotated[int, typer.Option(
+        help="Gradient steps per update (JaxMARL epochs).")]
+    learning_rate = Annotated[float, typer.Option(
+        help="RAdam learning rate.")]
+    batch_size = Annotated[int, typer.Option(
+        help=f"Segments of {_D.rollout_steps} steps per minibatch.")]
+    learning_starts = Annotated[int, typer.Option(
+        help="Env steps collected before the first gradient step.")]
+    buffer_size = Annotated[int, typer.Option(
+        help=f"Replay capacity in {_D.rollout_steps}-step segments.")]
+    target_update = Annotated[str, typer.Option(
+        help=f"'soft' (tau {_D.tau:g} per update) or 'hard'.")]
+    matmul_dtype = Annotated[str, typer.Option(
+        help=("Input precision of the gradient steps' matmuls: float32, bfloat16 (1.3x faster "
+              "at hidden 256 on CPUs with AVX512-BF16/AMX; acting and tests stay float32), or "
+              "auto: bfloat16 on such a CPU from hidden 128 up, else float32."))]
+    seed = Annotated[int, typer.Option(
+        help="PRNG seed: same seed and options, same policy.")]
+    test_every = Annotated[float, typer.Option(
+        help="Share of training between tests.")]
+    test_envs = Annotated[int, typer.Option(
+        help="Envs per test (one episode each).")]
+    out = Annotated[Path, typer.Option(
+        help="Run directory to write.")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing --out.")]
+    resume = Annotated[Optional[Path], typer.Option(
+        help=("Continue the unfinished run in this directory from its last saved test, with the"
+              " run's own config (no other option but the device options may be given)."))]
+
+
 def pretrain(
     ctx: typer.Context,
-    scenario: str = typer.Option(_D.scenario, help="SMAX scenario."),
-    total_steps: str = typer.Option(format_count(_D.total_steps),
-                                    help="Env steps to train for (e.g. 2e6)."),
-    num_envs: int = typer.Option(_D.num_envs, help="Parallel training envs."),
-    hidden_size: int = typer.Option(_D.network.hidden_size,
-                                     help="GRU hidden size of the agent network."),
-    gradient_steps: int = typer.Option(
-        _D.gradient_steps, help="Gradient steps per update (JaxMARL epochs)."),
-    learning_rate: float = typer.Option(_D.learning_rate, help="RAdam learning rate."),
-    batch_size: int = typer.Option(
-        _D.batch_size, help=f"Segments of {_D.rollout_steps} steps per minibatch."),
-    learning_starts: int = typer.Option(
-        _D.learning_starts, help="Env steps collected before the first gradient step."),
-    buffer_size: int = typer.Option(
-        _D.buffer_size, help=f"Replay capacity in {_D.rollout_steps}-step segments."),
-    target_update: str = typer.Option(
-        _D.target_update, help=f"'soft' (tau {_D.tau:g} per update) or 'hard'."),
-    matmul_dtype: str = typer.Option(
-        _D.train_matmul_dtype, help="Input precision of the gradient steps' matmuls: float32, bfloat16 "
-                     "(1.3x faster at hidden 256 on CPUs with AVX512-BF16/AMX; acting and "
-                     "tests stay float32), or auto: bfloat16 on such a CPU from hidden 128 "
-                     "up, else float32."),
-    seed: int = typer.Option(_D.seed, help="PRNG seed: same seed and options, same policy."),
-    test_every: float = typer.Option(_D.test_every, help="Share of training between tests."),
-    test_envs: int = typer.Option(_D.test_envs, help="Envs per test (one episode each)."),
-    out: Path = typer.Option(Path("runs/pretrain"), help="Run directory to write."),
-    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
-    resume: Optional[Path] = typer.Option(
-        None, help="Continue the unfinished run in this directory from its last saved test, with "
-                   "the run's own config (no other option but the device options may be "
-                   "given)."),
+    scenario: PretrainOptions.scenario = _D.scenario,
+    total_steps: PretrainOptions.total_steps = format_count(_D.total_steps),
+    num_envs: PretrainOptions.num_envs = _D.num_envs,
+    hidden_size: PretrainOptions.hidden_size = _D.network.hidden_size,
+    gradient_steps: PretrainOptions.gradient_steps = _D.gradient_steps,
+    learning_rate: PretrainOptions.learning_rate = _D.learning_rate,
+    batch_size: PretrainOptions.batch_size = _D.batch_size,
+    learning_starts: PretrainOptions.learning_starts = _D.learning_starts,
+    buffer_size: PretrainOptions.buffer_size = _D.buffer_size,
+    target_update: PretrainOptions.target_update = _D.target_update,
+    matmul_dtype: PretrainOptions.matmul_dtype = _D.train_matmul_dtype,
+    seed: PretrainOptions.seed = _D.seed,
+    test_every: PretrainOptions.test_every = _D.test_every,
+    test_envs: PretrainOptions.test_envs = _D.test_envs,
+    out: PretrainOptions.out = Path("runs/pretrain"),
+    overwrite: PretrainOptions.overwrite = False,
+    resume: PretrainOptions.resume = None,
     devices: Optional[int] = devices_option(),
     coordinator: Optional[str] = coordinator_option(),
     num_processes: Optional[int] = num_processes_option(),

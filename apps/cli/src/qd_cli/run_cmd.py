@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 import tomllib
 from pathlib import Path
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -139,18 +139,30 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
     return args, "redone"
 
 
+class RunOptions:
+    """The options of `qd run`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    preset = Annotated[str, typer.Option(
+        help="Bundled preset (demo, hour, gpu, thesis) or a TOML file.")]
+    out = Annotated[Optional[Path], typer.Option(
+        help="Directory for every stage's files; default runs/<preset name>.")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing --out.")]
+    show_preset = Annotated[Optional[str], typer.Option(
+        help="Print this preset's file (to copy and edit) and exit.")]
+    resume = Annotated[Optional[Path], typer.Option(
+        help=("Continue the interrupted pipeline in this directory, with its own preset.toml: "
+              "finished stages are kept, pretrain and evolve resume from their last checkpoint."))]
+
+
 def run(
     ctx: typer.Context,
-    preset: str = typer.Option("demo", help="Bundled preset (demo, hour, gpu, thesis) or a TOML file."),
-    out: Optional[Path] = typer.Option(
-        None, help="Directory for every stage's files; default runs/<preset name>."),
-    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
-    show_preset: Optional[str] = typer.Option(
-        None, help="Print this preset's file (to copy and edit) and exit."),
-    resume: Optional[Path] = typer.Option(
-        None, help="Continue the interrupted pipeline in this directory, with its own "
-                   "preset.toml: finished stages are kept, pretrain and evolve resume from "
-                   "their last checkpoint."),
+    preset: RunOptions.preset = "demo",
+    out: RunOptions.out = None,
+    overwrite: RunOptions.overwrite = False,
+    show_preset: RunOptions.show_preset = None,
+    resume: RunOptions.resume = None,
 ) -> None:
     """Run the whole job: pretrain -> seeds -> evolve (seeded) -> reevaluate -> league ->
     render -> report; a stage whose table the preset lacks is skipped (evolve, reevaluate,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import Annotated, List
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -15,34 +15,59 @@ from qd_core.config import SeedsConfig, seed_pretrain_defaults
 _SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()
 
 
+class SeedsOptions:
+    """The options of `qd seeds`: type and help; the defaults, which the
+    config dataclasses hold, are in the signature."""
+
+    init_policy = Annotated[str, typer.Option(
+        help=("The strong team every seed starts from (checkpoint path or builtin:<scenario>); "
+              "its network sizes are kept."))]
+    target = Annotated[List[float], typer.Option(
+        help="A target movement share in [0, 1] for one seed; repeatable. Default: "
+                 + ", ".join(f"{t:g}" for t in _SEEDS.targets) + ".")]
+    weight = Annotated[float, typer.Option(
+        help="Per-step shaping weight: reward - weight x |movement share - target|.")]
+    spread_target = Annotated[List[float], typer.Option(
+        help=("A target ally spread in [0, 1] for the seed of the same position; give one per "
+              "--target or none (no spread term)."))]
+    spread_weight = Annotated[float, typer.Option(
+        help=("Per-step spread shaping weight: reward - spread_weight x |ally spread - spread "
+              "target|."))]
+    total_steps = Annotated[str, typer.Option(
+        help="Env steps per seed.")]
+    num_envs = Annotated[int, typer.Option(
+        help="Training envs per seed.")]
+    gradient_steps = Annotated[int, typer.Option(
+        help="Gradient steps per update.")]
+    learning_rate = Annotated[float, typer.Option(
+        help="RAdam learning rate.")]
+    buffer_size = Annotated[int, typer.Option(
+        help="Replay capacity per seed in 128-step segments.")]
+    test_envs = Annotated[int, typer.Option(
+        help="Plain (unshaped) envs each seed is tested on at the end.")]
+    seed = Annotated[int, typer.Option(
+        help="PRNG seed: same seed and options, same seeds.")]
+    out = Annotated[Path, typer.Option(
+        help="Directory to write.")]
+    overwrite = Annotated[bool, typer.Option(
+        help="Replace an existing --out.")]
+
+
 def seeds(
-    init_policy: str = typer.Option(
-        _SEEDS.init_policy, help="The strong team every seed starts from (checkpoint path or "
-                                 "builtin:<scenario>); its network sizes are kept."),
-    target: List[float] = typer.Option(
-        [], help="A target movement share in [0, 1] for one seed; repeatable. Default: "
-                 + ", ".join(f"{t:g}" for t in _SEEDS.targets) + "."),
-    weight: float = typer.Option(
-        _SEEDS.weight, help="Per-step shaping weight: reward - weight x |movement share - "
-                            "target|."),
-    spread_target: List[float] = typer.Option(
-        [], help="A target ally spread in [0, 1] for the seed of the same position; give one "
-                 "per --target or none (no spread term)."),
-    spread_weight: float = typer.Option(
-        _SEEDS.spread_weight, help="Per-step spread shaping weight: reward - spread_weight x "
-                                   "|ally spread - spread target|."),
-    total_steps: str = typer.Option(f"{_TRAIN.total_steps:g}".replace("e+0", "e"),
-                                    help="Env steps per seed."),
-    num_envs: int = typer.Option(_TRAIN.num_envs, help="Training envs per seed."),
-    gradient_steps: int = typer.Option(_TRAIN.gradient_steps, help="Gradient steps per update."),
-    learning_rate: float = typer.Option(_TRAIN.learning_rate, help="RAdam learning rate."),
-    buffer_size: int = typer.Option(_TRAIN.buffer_size,
-                                    help="Replay capacity per seed in 128-step segments."),
-    test_envs: int = typer.Option(_TRAIN.test_envs,
-                                  help="Plain (unshaped) envs each seed is tested on at the end."),
-    seed: int = typer.Option(_TRAIN.seed, help="PRNG seed: same seed and options, same seeds."),
-    out: Path = typer.Option(Path("runs/seeds"), help="Directory to write."),
-    overwrite: bool = typer.Option(False, help="Replace an existing --out."),
+    init_policy: SeedsOptions.init_policy = _SEEDS.init_policy,
+    target: SeedsOptions.target = [],
+    weight: SeedsOptions.weight = _SEEDS.weight,
+    spread_target: SeedsOptions.spread_target = [],
+    spread_weight: SeedsOptions.spread_weight = _SEEDS.spread_weight,
+    total_steps: SeedsOptions.total_steps = f"{_TRAIN.total_steps:g}".replace("e+0", "e"),
+    num_envs: SeedsOptions.num_envs = _TRAIN.num_envs,
+    gradient_steps: SeedsOptions.gradient_steps = _TRAIN.gradient_steps,
+    learning_rate: SeedsOptions.learning_rate = _TRAIN.learning_rate,
+    buffer_size: SeedsOptions.buffer_size = _TRAIN.buffer_size,
+    test_envs: SeedsOptions.test_envs = _TRAIN.test_envs,
+    seed: SeedsOptions.seed = _TRAIN.seed,
+    out: SeedsOptions.out = Path("runs/seeds"),
+    overwrite: SeedsOptions.overwrite = False,
 ) -> None:
     """Train copies of a strong team toward different movement shares, all at once:
     seed_<i>.safetensors, seeds.csv and config.json in --out. Give the
