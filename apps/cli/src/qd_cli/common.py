@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 # soft_wrap: long paths in messages stay on one line, so they can be copied.
 console = Console(stderr=True, soft_wrap=True)
@@ -126,3 +128,30 @@ def describe_mesh(mesh) -> str:
     from smax_runtime.devices import describe
 
     return describe(mesh)
+
+
+@contextmanager
+def user_errors(*errors: type[Exception]):
+    """Turn the errors a user can fix into CliError: each of `errors` by its own message, any
+    other ValueError (a config's validation) as a bad option."""
+    try:
+        yield
+    except CliError:
+        raise
+    except errors as e:
+        raise CliError(str(e)) from None
+    except ValueError as e:
+        raise CliError(f"bad option: {e}") from None
+
+
+def progress_bar(*fields: TextColumn) -> Progress:
+    """A bar with the task's name, `fields`, elapsed and remaining time, on stderr."""
+    return Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
+                    *fields, TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+                    transient=False)
+
+
+def interrupted(advice: str) -> "typer.Exit":
+    """After Ctrl-C: what was kept and how to go on, and exit code 130 (as a shell's)."""
+    console.print(f"[yellow]interrupted[/]: {advice}")
+    return typer.Exit(code=130)

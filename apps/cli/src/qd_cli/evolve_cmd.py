@@ -8,12 +8,13 @@ from pathlib import Path
 from typing import Annotated, List, Optional
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import TextColumn
 
 from qd_cli.common import (
     DEVICE_OPTIONS, CliError, console, coordinator_option, describe_mesh, devices_option,
-    discard_unstarted_run, flags_given, format_count, num_processes_option, on_command_line,
-    open_devices, parse_count, prepare_out_dir, process_id_option,
+    discard_unstarted_run, flags_given, format_count, interrupted, num_processes_option,
+    on_command_line, open_devices, parse_count, prepare_out_dir, process_id_option,
+    progress_bar, user_errors,
 )
 from qd_core.config import EmitterConfig, EvolveConfig
 from qmix_rl.config import NetworkConfig
@@ -163,20 +164,40 @@ def evolve(
     # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
     # import does).
     mesh = open_devices(devices, coordinator, num_processes, process_id)
-    from smax_runtime.devices import DeviceError, check_divides, is_writer
-    from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
-    from qd_core.run import CONFIG_FILE, load_seed_policies, read_run_config, run_evolution
-    from qmix_rl.checkpoint import CheckpointError
-    from smax_runtime.env import UnknownScenarioError
+    from smax_runtime.devices import is_writer
 
+    cfg, seeds, seed_refs, out = _plan(ctx, mesh)
+    if resume is None and is_writer():  # the other processes of a run write nothing
+        out = prepare_out_dir(out, overwrite)
+    console.print(_banner(cfg, seed_refs, resume is not None, describe_mesh(mesh), out))
+    summary = _evolve_with_progress(cfg, out, seeds, seed_refs, resume is not None, mesh)
+    final = summary["final"]
+    console.print(
+        f"done: {summary['iteration']:,} iterations, {summary['env_steps']:,} env steps in "
+        f"{summary['wall_time']:.0f} s; coverage {final['coverage']:.0f}%, max fitness "
+        f"{final['max_fitness']:.3f}, QD score {final['qd_score']:.2f}. "
+        f"Repertoire: {summary['repertoire']}"
+    )
+
+
+def _plan(ctx: typer.Context, mesh):
+    """The run's config, seed teams and references, and directory, from the options (a new
+    run) or from the run's own config.json (--resume); CliError for anything wrong."""
+    from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
+    from qd_core.run import read_run_config, seeds_and_network
+    from qmix_rl.checkpoint import CheckpointError
+    from smax_runtime.devices import DeviceError, check_divides
+    from smax_runtime.env import UnknownScenarioError, check_scenario
+
+    o = ctx.params
     seeds = []
-    try:
-        steps = parse_count(total_steps, "--total-steps")
-        if resume is not None:
+    with user_errors(UnknownScenarioError, DeviceError, CheckpointError, RepertoireError):
+        steps = parse_count(o["total_steps"], "--total-steps")
+        if o["resume"] is not None:
             if given := flags_given(ctx, [n for n in ctx.params if n not in _FREE_ON_RESUME]):
                 raise CliError(f"{given} cannot be changed on --resume: the run's own "
                                f"config.json fixes them (only --total-steps may extend it)")
-            out = Path(resume)
+            out = Path(o["resume"])
             cfg, run_config = read_run_config(out)
             if not (out / RUN_STATE_FILE).is_file():
                 raise CliError(f"{out} has no {RUN_STATE_FILE} to resume from")
@@ -184,89 +205,70 @@ def evolve(
                 cfg = replace(cfg, total_steps=steps)
             seed_refs = run_config.get("seed_policies", [])
         else:
-            if batch_size < pg_offspring + head_offspring:
-                raise CliError(f"--batch-size ({batch_size}) must be at least --pg-offspring "
-                               f"+ --head-offspring ({pg_offspring} + {head_offspring}); the "
-                               f"rest are Iso+LineDD offspring")
-            if pg_offspring < 0 or head_offspring < 0:
-                raise CliError(f"--pg-offspring and --head-offspring cannot be negative, got "
-                               f"{pg_offspring} and {head_offspring}")
-            from smax_runtime.env import check_scenario
-
-            check_scenario(scenario)
-            sizes = {k: v for k, v in (("hidden_size", hidden_size),
-                                       ("mixer_embed_dim", mixer_embed_dim),
-                                       ("mixer_hypernet_hidden", mixer_hypernet_hidden))
-                     if v is not None}
-            seeds, network = load_seed_policies(seed_policy, scenario)
-            if network is not None and any(getattr(network, k) != v for k, v in sizes.items()):
-                raise CliError(
-                    f"the seed policy fixes the network sizes {network.__dict__}; drop the "
-                    f"size options or pass a seed policy with sizes {sizes}")
-            network = network or NetworkConfig(**sizes)
-            cfg = EvolveConfig(
-                scenario=scenario, total_steps=steps, num_envs=num_envs,
-                random_init=random_init, seed=seed, checkpoint_every=checkpoint_every,
-                rescore_every=rescore_every, rescore_envs=rescore_envs,
-                confirm_envs=confirm_envs,
-                chunk_iterations=chunk_iterations, network=network,
-                emitter=EmitterConfig(
-                    pg_offspring=pg_offspring, head_offspring=head_offspring,
-                    ga_offspring=batch_size - pg_offspring - head_offspring,
-                    head_sigma=head_sigma,
-                    gradient_steps=gradient_steps, minibatch_episodes=minibatch_episodes,
-                    buffer_episodes=buffer_episodes, learning_rate=learning_rate,
-                    iso_sigma=iso_sigma, line_sigma=line_sigma,
-                    pg_parents=pg_parents, frontier_fitness=frontier_fitness,
-                    pg_aim=pg_aim, aim_weight=aim_weight, aim_spread_weight=aim_spread_weight,
-                    train_matmul_dtype=matmul_dtype,
-                    **({} if packing else {"pack_shares": ()}),
-                ),
-            )
-            if random_init + len(seeds) == 0:
+            check_scenario(o["scenario"])
+            sizes = {k: o[k] for k in ("hidden_size", "mixer_embed_dim",
+                                       "mixer_hypernet_hidden") if o[k] is not None}
+            seeds, network = seeds_and_network(o["seed_policy"], o["scenario"], sizes)
+            cfg, seed_refs, out = _new_config(o, steps, network), list(o["seed_policy"]), o["out"]
+            if cfg.random_init + len(seeds) == 0:
                 raise CliError("the initial population is empty: give --random-init > 0 "
                                "or a --seed-policy")
-            seed_refs = list(seed_policy)
         cfg.validate()
         check_divides(mesh, **{"--batch-size": cfg.emitter.batch_size,
                                "--pg-offspring": cfg.emitter.pg_offspring})
-    except (UnknownScenarioError, DeviceError) as e:
-        raise CliError(str(e)) from None
-    except (CheckpointError, RepertoireError) as e:
-        raise CliError(str(e)) from None
-    except ValueError as e:
-        raise CliError(f"bad option: {e}") from None
-    if resume is None and is_writer():  # the other processes of a run write nothing
-        out = prepare_out_dir(out, overwrite)
+    return cfg, seeds, seed_refs, Path(out)
 
-    per_iteration = cfg.env_steps_per_iteration(100)
-    total_iterations = cfg.total_iterations(100)
-    console.print(
+
+def _new_config(o: dict, steps: int, network: NetworkConfig) -> EvolveConfig:
+    batch, pg, head = o["batch_size"], o["pg_offspring"], o["head_offspring"]
+    if batch < pg + head:
+        raise CliError(f"--batch-size ({batch}) must be at least --pg-offspring + "
+                       f"--head-offspring ({pg} + {head}); the rest are Iso+LineDD offspring")
+    if pg < 0 or head < 0:
+        raise CliError(f"--pg-offspring and --head-offspring cannot be negative, got {pg} and "
+                       f"{head}")
+    emitter = EmitterConfig(
+        pg_offspring=pg, head_offspring=head, ga_offspring=batch - pg - head,
+        train_matmul_dtype=o["matmul_dtype"], **({} if o["packing"] else {"pack_shares": ()}),
+        **{k: o[k] for k in ("head_sigma", "gradient_steps", "minibatch_episodes",
+                             "buffer_episodes", "learning_rate", "iso_sigma", "line_sigma",
+                             "pg_parents", "frontier_fitness", "pg_aim", "aim_weight",
+                             "aim_spread_weight")})
+    return EvolveConfig(
+        total_steps=steps, network=network, emitter=emitter,
+        **{k: o[k] for k in ("scenario", "num_envs", "random_init", "seed", "checkpoint_every",
+                             "rescore_every", "rescore_envs", "confirm_envs",
+                             "chunk_iterations")})
+
+
+def _banner(cfg: EvolveConfig, seed_refs, resume: bool, where: str, out: Path) -> str:
+    e = cfg.emitter
+    return (
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
-        f"{total_iterations:,} iterations x {per_iteration:,} env steps, batch "
-        f"{cfg.emitter.batch_size} ({cfg.emitter.pg_offspring} PG, "
-        f"{cfg.emitter.head_offspring} head"
-        + (f" from the frontier of fitness {cfg.emitter.frontier_fitness:g}"
-           if cfg.emitter.pg_parents == "frontier" else "")
-        + (" aimed at weaker neighbouring cells" if cfg.emitter.pg_aim == "neighbours" else "")
-        + "), hidden "
-        f"{cfg.network.hidden_size}, "
+        f"{cfg.total_iterations(100):,} iterations x {cfg.env_steps_per_iteration(100):,} env "
+        f"steps, batch {e.batch_size} ({e.pg_offspring} PG, {e.head_offspring} head"
+        + (f" from the frontier of fitness {e.frontier_fitness:g}"
+           if e.pg_parents == "frontier" else "")
+        + (" aimed at weaker neighbouring cells" if e.pg_aim == "neighbours" else "")
+        + f"), hidden {cfg.network.hidden_size}, "
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
            if cfg.rescore_every else "")
         + (f"entrants confirmed on {cfg.confirm_envs} more envs, " if cfg.confirm_envs else "")
-        + f"seeds: {', '.join(seed_refs) or 'none'}, on "
-        f"{describe_mesh(mesh)}; writing to {out}"
-    )
-    columns = (
-        TextColumn("[progress.description]{task.description}"), BarColumn(),
-        TextColumn("{task.completed:,.0f}/{task.total:,.0f} it"),
-        TextColumn("{task.fields[rate]:,.0f} steps/s"),
-        TextColumn("cov {task.fields[cov]:.0f}% max {task.fields[best]:.2f} "
-                   "QD {task.fields[qd]:.1f}"),
-        TimeElapsedColumn(), TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task("evolve", total=total_iterations, rate=0.0, cov=0.0, best=0.0, qd=0.0)
+        + f"seeds: {', '.join(seed_refs) or 'none'}, on {where}; writing to {out}")
+
+
+def _evolve_with_progress(cfg: EvolveConfig, out: Path, seeds, seed_refs, resume: bool,
+                          mesh) -> dict:
+    from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
+    from qd_core.run import CONFIG_FILE, run_evolution
+
+    fields = (TextColumn("{task.completed:,.0f}/{task.total:,.0f} it"),
+              TextColumn("{task.fields[rate]:,.0f} steps/s"),
+              TextColumn("cov {task.fields[cov]:.0f}% max {task.fields[best]:.2f} "
+                         "QD {task.fields[qd]:.1f}"))
+    with progress_bar(*fields) as bar:
+        task = bar.add_task("evolve", total=cfg.total_iterations(100), rate=0.0, cov=0.0,
+                            best=0.0, qd=0.0)
 
         def on_progress(p):
             bar.update(task, completed=p.iteration, rate=p.steps_per_second, cov=p.coverage,
@@ -276,14 +278,12 @@ def evolve(
                     f"iteration {p.iteration:,}/{p.total_iterations:,}, {p.env_steps:,} env "
                     f"steps, {p.steps_per_second:,.0f} steps/s, coverage {p.coverage:.0f}%, "
                     f"max fitness {p.max_fitness:.3f}, QD score {p.qd_score:.2f}"
-                    + (" (checkpoint saved)" if p.checkpointed else "")
-                )
+                    + (" (checkpoint saved)" if p.checkpointed else ""))
 
         try:
-            summary = run_evolution(cfg, out, seeds, seed_refs, on_progress,
-                                    resume=resume is not None, mesh=mesh)
-        except RepertoireError as e:
-            raise CliError(str(e)) from None
+            with user_errors(RepertoireError):
+                return run_evolution(cfg, out, seeds, seed_refs, on_progress, resume=resume,
+                                     mesh=mesh)
         except KeyboardInterrupt:
             bar.stop()
             if (out / RUN_STATE_FILE).is_file():
@@ -295,15 +295,7 @@ def evolve(
             else:
                 advice = (f"stopped before the first checkpoint: {out} holds nothing to "
                           f"continue from; start again with --overwrite")
-            console.print(f"[yellow]interrupted[/]: {advice}")
-            raise typer.Exit(code=130) from None
-    final = summary["final"]
-    console.print(
-        f"done: {summary['iteration']:,} iterations, {summary['env_steps']:,} env steps in "
-        f"{summary['wall_time']:.0f} s; coverage {final['coverage']:.0f}%, max fitness "
-        f"{final['max_fitness']:.3f}, QD score {final['qd_score']:.2f}. "
-        f"Repertoire: {summary['repertoire']}"
-    )
+            raise interrupted(advice) from None
 
 
 def export_elite(

@@ -7,7 +7,9 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from qd_cli.common import CliError, console, format_count, parse_count, prepare_out_dir
+from qd_cli.common import (
+    CliError, console, format_count, interrupted, parse_count, prepare_out_dir, user_errors,
+)
 from qd_core.config import GrowthConfig
 
 _D = GrowthConfig()
@@ -50,6 +52,7 @@ class GrowOptions:
 
 
 def grow(
+    ctx: typer.Context,
     init_policy: GrowOptions.init_policy = list(_D.init_policies),
     rounds: GrowOptions.rounds = _D.rounds,
     budget_minutes: GrowOptions.budget_minutes = _D.budget_minutes,
@@ -71,37 +74,47 @@ def grow(
 
     Example: qd grow --init-policy builtin:2s3z --rounds 4 --out runs/grow
     """
-    from qd_core.growth import GROW_STATE_FILE, run_growth
-    from qd_core.repertoire import RepertoireError
-    from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.pretrain import TrainingDiverged
+    from qd_core.growth import GROW_STATE_FILE
 
     if resume is not None:
         if not (Path(resume) / GROW_STATE_FILE).is_file():
             raise CliError(f"{resume} is not a growth run directory (no {GROW_STATE_FILE})")
         out, cfg = Path(resume), None
     else:
-        try:
-            cfg = _D.with_options(
-                init_policies=tuple(init_policy), rounds=rounds, budget_minutes=budget_minutes,
-                seeds_per_round=seeds_per_round, placement_envs=placement_envs,
-                strong_win_rate=strong_win_rate, reach=reach, max_attempts=max_attempts,
-                seed=seed, seed_steps=parse_count(seed_steps, "--seed-steps"),
-                evolve_iterations=iterations)
-            cfg.validate()
-            from qd_core.growth import starting_teams
-
-            starting_teams(cfg.init_policies)  # a clear error before the directory is made
-        except CheckpointError as e:
-            raise CliError(str(e)) from None
-        except ValueError as e:
-            raise CliError(f"bad option: {e}") from None
+        cfg = _new_config(ctx.params)
         out = prepare_out_dir(out, overwrite)
         console.print(f"growing from {', '.join(cfg.init_policies)}: {cfg.rounds} rounds of "
                       f"{cfg.seeds_per_round} seeds x {cfg.seeds.train.total_steps:,} steps "
                       f"and {cfg.evolve_iterations} MAP-Elites iterations"
                       + (f", budget {cfg.budget_minutes:g} min" if cfg.budget_minutes else "")
                       + f"; writing to {out}")
+    summary = _grow_with_progress(cfg, out, resume is not None)
+    console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "
+                  f"{summary['elapsed_s'] / 60:.1f} min; count the strong cells with "
+                  f"`qd reevaluate {out} --all-cells`")
+
+
+def _new_config(o: dict) -> GrowthConfig:
+    from qd_core.growth import starting_teams
+    from qmix_rl.checkpoint import CheckpointError
+
+    with user_errors(CheckpointError):
+        cfg = _D.with_options(
+            init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
+            seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
+            **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
+                                 "placement_envs", "strong_win_rate", "reach", "max_attempts",
+                                 "seed")})
+        cfg.validate()
+        starting_teams(cfg.init_policies)  # a clear error before the directory is made
+    return cfg
+
+
+def _grow_with_progress(cfg, out: Path, resume: bool) -> dict:
+    from qd_core.growth import run_growth
+    from qd_core.repertoire import RepertoireError
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.pretrain import TrainingDiverged
 
     def on_progress(p):
         console.print(f"[{p.elapsed_s / 60:5.1f} min] round {p.round + 1}/{p.rounds} "
@@ -118,17 +131,12 @@ def grow(
                           f"coverage {p.coverage:.0f}%, max fitness {p.max_fitness:.3f}")
 
     try:
-        summary = run_growth(cfg, out, resume=resume is not None, on_progress=on_progress,
-                             seed_progress=seed_progress, evolve_progress=evolve_progress)
-    except (RepertoireError, CheckpointError, TrainingDiverged) as e:
-        raise CliError(str(e)) from None
+        with user_errors(RepertoireError, CheckpointError, TrainingDiverged):
+            return run_growth(cfg, out, resume=resume, on_progress=on_progress,
+                              seed_progress=seed_progress, evolve_progress=evolve_progress)
     except KeyboardInterrupt:
-        console.print(f"[yellow]interrupted[/]: every finished stage is kept; continue with "
-                      f"`qd grow --resume {out}`")
-        raise typer.Exit(code=130) from None
-    console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "
-                  f"{summary['elapsed_s'] / 60:.1f} min; count the strong cells with "
-                  f"`qd reevaluate {out} --all-cells`")
+        raise interrupted(f"every finished stage is kept; continue with "
+                          f"`qd grow --resume {out}`") from None
 
 
 

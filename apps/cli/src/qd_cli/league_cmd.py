@@ -9,8 +9,8 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from qd_cli.common import CliError, console
-from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
+from qd_cli.common import CliError, console, user_errors
+from qd_cli.selection import choose_cells, load_run_repertoire
 from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD, LeagueConfig
 
 _D = LeagueConfig()
@@ -64,24 +64,15 @@ def league(
     Example: qd league runs/demo/evolve --top 10 --include-heuristic
     """
     from playstyle_eval.league import (
-        HEURISTIC, LEAGUE_FILE, LEAGUE_PNG, Participant, counter_text, league_png, play_league,
-        standings, write_league,
+        LEAGUE_FILE, LEAGUE_PNG, league_entrants, league_png, play_league, write_league,
     )
-    from playstyle_eval.ratings import (
-        CYCLE_SHARE, RATINGS_FILE, cycles, cycles_text, nash_support, pair_results,
-        rating_text, ratings_table, write_ratings,
-    )
-    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
-    from qd_core.repertoire import RepertoireError
-    from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
+    from playstyle_eval.ratings import RATINGS_FILE
+    from qmix_rl.checkpoint import CheckpointError
     from smax_runtime.fileio import atomic_write_bytes
-    from smax_runtime.env import make_two_sided_smax
-    from smax_runtime.sides import SideError, check_mirrored
+    from smax_runtime.sides import SideError
 
-    try:
+    with user_errors():
         cfg = LeagueConfig(num_envs=num_envs, seed=seed, pair_batch=pair_batch).validate()
-    except ValueError as e:
-        raise CliError(str(e)) from None
     rep = load_run_repertoire(run_dir)
     out = Path(run_dir) / LEAGUE_FILE
     for existing in (out, Path(run_dir) / RATINGS_FILE):
@@ -92,30 +83,9 @@ def league(
         raise CliError(f"a league needs at least 2 elites; the selection has {len(chosen)} "
                        f"(cell {chosen[0]}): widen it with --top K, --cells or a lower "
                        f"--threshold")
-    tags = {}
-    if (Path(run_dir) / REEVALUATION_FILE).is_file():
-        try:
-            table = read_reevaluation(Path(run_dir) / REEVALUATION_FILE)
-            # "Focus fire 92%; Flanking ranged unit 51%" -> "Focus fire, Flanking ranged unit"
-            tags = {int(r["cell"]): re.sub(r" \d+%", "", str(r["tags"])).replace(";", ",")
-                    for r in table.to_dict("records")}
-        except RepertoireError:
-            pass  # labels only; the league does not need them
-    participants = [Participant(f"cell {c}", tags.get(c, "")) for c in chosen]
-    params = [rep.elite(c) for c in chosen]
-    try:
-        for ref in policy:
-            ckpt = load_policy_checkpoint(ref, scenario=rep.spec.scenario, network=rep.network)
-            participants.append(Participant(str(ref)))
-            params.append(ckpt.params)
-        check_mirrored(make_two_sided_smax(rep.spec.scenario))  # both teams alike?
-    except (CheckpointError, SideError) as e:
-        raise CliError(str(e)) from None
-    if len({p.name for p in participants}) < len(participants):
-        raise CliError("a team is named twice; give each --policy once")
-    if include_heuristic:
-        participants.append(Participant(HEURISTIC))
-        params.append(None)
+    with user_errors(CheckpointError, SideError):
+        participants, params = league_entrants(rep, chosen, policy, include_heuristic,
+                                               _tags(Path(run_dir)))
     pairs = len(participants) ** 2
     with console.status(f"league: {len(participants)} teams, {pairs} ordered pairs x "
                         f"{num_envs} battles (one compiled call)..."):
@@ -128,11 +98,38 @@ def league(
     atomic_write_bytes(png, league_png(
         table, labels, f"League on {rep.spec.scenario}: {num_envs} battles per pair"))
     console.print(f"{pairs * num_envs:,} battles in {seconds:.1f} s; written to {out} and {png}")
+    _write_and_print_ratings(table, Path(run_dir) / RATINGS_FILE)
+
+
+def _tags(run_dir: Path) -> dict[int, str]:
+    """Each re-evaluated cell's tags as a label ("Focus fire, Flanking ranged unit"), or none
+    before `qd reevaluate`: labels only, the league does not need them."""
+    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+    from qd_core.repertoire import RepertoireError
+
+    if not (run_dir / REEVALUATION_FILE).is_file():
+        return {}
+    try:
+        table = read_reevaluation(run_dir / REEVALUATION_FILE)
+    except RepertoireError:
+        return {}
+    # "Focus fire 92%; Flanking ranged unit 51%" -> "Focus fire, Flanking ranged unit"
+    return {int(r["cell"]): re.sub(r" \d+%", "", str(r["tags"])).replace(";", ",")
+            for r in table.to_dict("records")}
+
+
+def _write_and_print_ratings(table, path: Path) -> None:
+    from playstyle_eval.league import counter_text, standings
+    from playstyle_eval.ratings import (
+        CYCLE_SHARE, cycles, cycles_text, nash_support, pair_results, rating_text,
+        ratings_table, write_ratings,
+    )
+
     ratings = ratings_table(table)
-    write_ratings(ratings, Path(run_dir) / RATINGS_FILE)
+    write_ratings(ratings, path)
     by_team = {r["team"]: r for r in ratings.to_dict("records")}
     console.print(f"ratings (Bradley-Terry, Elo scale, 95 % interval) and the Nash mixture "
-                  f"written to {Path(run_dir) / RATINGS_FILE}")
+                  f"written to {path}")
     for s in standings(table):
         r = by_team[s.name]
         console.print(f"  {s.name}: rating {rating_text(r)}, Nash weight "

@@ -6,12 +6,12 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import TextColumn
 
 from qd_cli.common import (
     DEVICE_OPTIONS, CliError, console, coordinator_option, describe_mesh, devices_option,
-    discard_unstarted_run, flags_given, format_count, num_processes_option, open_devices,
-    parse_count, prepare_out_dir, process_id_option,
+    discard_unstarted_run, flags_given, format_count, interrupted, num_processes_option,
+    open_devices, parse_count, prepare_out_dir, process_id_option, progress_bar, user_errors,
 )
 from qmix_rl.config import PretrainConfig
 
@@ -95,42 +95,9 @@ def pretrain(
     # First: joining a multi-host run must come before anything starts JAX (JaxMARL's
     # import does).
     mesh = open_devices(devices, coordinator, num_processes, process_id)
-    from smax_runtime.devices import DeviceError, check_divides, is_writer
-    from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.config import NetworkConfig
-    from smax_runtime.env import UnknownScenarioError
-    from qmix_rl.pretrain import (
-        TrainingDiverged, check_resumable, read_run_config, run_pretraining,
-    )
+    from smax_runtime.devices import is_writer
 
-    try:
-        if resume is not None:
-            free = ("resume", *DEVICE_OPTIONS)
-            if given := flags_given(ctx, [n for n in ctx.params if n not in free]):
-                raise CliError(f"{given} cannot be given with --resume: the run's own "
-                               f"config.json fixes every setting but the devices")
-            out = Path(resume)
-            cfg = read_run_config(out)
-            check_resumable(out)
-        else:
-            steps = parse_count(total_steps, "--total-steps")
-            cfg = PretrainConfig(
-                scenario=scenario, total_steps=steps, num_envs=num_envs, seed=seed,
-                test_every=test_every, test_envs=test_envs, gradient_steps=gradient_steps,
-                learning_rate=learning_rate, buffer_size=buffer_size, batch_size=batch_size,
-                learning_starts=learning_starts,
-                target_update=target_update, network=NetworkConfig(hidden_size=hidden_size),
-                train_matmul_dtype=matmul_dtype,
-            )
-        cfg.validate()
-        cfg = cfg.resolved()
-        check_divides(mesh, **{"--num-envs": cfg.num_envs, "--batch-size": cfg.batch_size})
-    except (UnknownScenarioError, DeviceError) as e:
-        raise CliError(str(e)) from None
-    except CheckpointError as e:
-        raise CliError(str(e)) from None
-    except ValueError as e:
-        raise CliError(f"bad option: {e}") from None
+    cfg, out = _plan(ctx, mesh)
     if resume is None and is_writer():  # the other processes of a run write nothing
         out = prepare_out_dir(out, overwrite)
     console.print(
@@ -139,13 +106,56 @@ def pretrain(
         f"{cfg.network.hidden_size}, {cfg.train_matmul_dtype} gradient matmuls, on "
         f"{describe_mesh(mesh)}; writing to {out}"
     )
-    columns = (
-        TextColumn("[progress.description]{task.description}"), BarColumn(),
-        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
-        TextColumn("{task.fields[rate]:,.0f} steps/s"), TextColumn("win {task.fields[win]}"),
-        TimeElapsedColumn(), TimeRemainingColumn(),
+    summary = _pretrain_with_progress(cfg, out, resume is not None, mesh)
+    final = summary["final"]
+    console.print(
+        f"done in {summary['wall_time']:.0f} s: test return {final['test_return']:.3f}, "
+        f"win rate {100 * final['test_win_rate']:.1f}% (mean of last 3 tests "
+        f"{100 * summary['mean_last3_win_rate']:.1f}%). Policy: {summary['policy']}"
     )
-    with Progress(*columns, console=console, transient=False) as bar:
+
+
+def _plan(ctx: typer.Context, mesh) -> tuple[PretrainConfig, Path]:
+    """The run's resolved config and directory, from the options or (--resume) from the
+    run's own config.json; CliError for anything wrong."""
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.config import NetworkConfig
+    from qmix_rl.pretrain import check_resumable, read_run_config
+    from smax_runtime.devices import DeviceError, check_divides
+    from smax_runtime.env import UnknownScenarioError
+
+    o = ctx.params
+    with user_errors(UnknownScenarioError, DeviceError, CheckpointError):
+        if o["resume"] is not None:
+            free = ("resume", *DEVICE_OPTIONS)
+            if given := flags_given(ctx, [n for n in ctx.params if n not in free]):
+                raise CliError(f"{given} cannot be given with --resume: the run's own "
+                               f"config.json fixes every setting but the devices")
+            out = Path(o["resume"])
+            cfg = read_run_config(out)
+            check_resumable(out)
+        else:
+            out = o["out"]
+            cfg = PretrainConfig(
+                total_steps=parse_count(o["total_steps"], "--total-steps"),
+                network=NetworkConfig(hidden_size=o["hidden_size"]),
+                train_matmul_dtype=o["matmul_dtype"],
+                **{k: o[k] for k in ("scenario", "num_envs", "seed", "test_every", "test_envs",
+                                     "gradient_steps", "learning_rate", "buffer_size",
+                                     "batch_size", "learning_starts", "target_update")})
+        cfg.validate()
+        cfg = cfg.resolved()
+        check_divides(mesh, **{"--num-envs": cfg.num_envs, "--batch-size": cfg.batch_size})
+    return cfg, Path(out)
+
+
+def _pretrain_with_progress(cfg: PretrainConfig, out: Path, resume: bool, mesh) -> dict:
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.pretrain import TrainingDiverged, run_pretraining
+
+    fields = (TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+              TextColumn("{task.fields[rate]:,.0f} steps/s"), TextColumn("win {task.fields[win]}"))
+    with progress_bar(*fields) as bar:
         task = bar.add_task("pretrain", total=cfg.num_updates * cfg.steps_per_update,
                             rate=0.0, win="-")
 
@@ -163,20 +173,11 @@ def pretrain(
                 )
 
         try:
-            summary = run_pretraining(cfg, out, on_progress, resume=resume is not None,
-                                      mesh=mesh)
-        except (TrainingDiverged, CheckpointError) as e:
-            raise CliError(str(e)) from None
+            with user_errors(TrainingDiverged, CheckpointError):
+                return run_pretraining(cfg, out, on_progress, resume=resume, mesh=mesh)
         except KeyboardInterrupt:
             bar.stop()
-            console.print(f"[yellow]interrupted[/]: {interrupted_advice(out)}")
-            raise typer.Exit(code=130) from None
-    final = summary["final"]
-    console.print(
-        f"done in {summary['wall_time']:.0f} s: test return {final['test_return']:.3f}, "
-        f"win rate {100 * final['test_win_rate']:.1f}% (mean of last 3 tests "
-        f"{100 * summary['mean_last3_win_rate']:.1f}%). Policy: {summary['policy']}"
-    )
+            raise interrupted(interrupted_advice(out)) from None
 
 
 def interrupted_advice(out: Path) -> str:

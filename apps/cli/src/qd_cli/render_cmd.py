@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from qd_cli.common import CliError, console
-from qd_cli.reevaluate_cmd import choose_cells, load_run_repertoire
+from qd_cli.selection import choose_cells, load_run_repertoire
 from playstyle_eval.config import DEFAULT_FITNESS_THRESHOLD
 
 

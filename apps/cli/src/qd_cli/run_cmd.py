@@ -189,58 +189,7 @@ def run(
     else:
         out = Path(out) if out is not None else Path("runs") / preset_path.stem
     text = preset_path.read_text()
-    plan: list[tuple[str, list[str]]] = []
-    pretrain_dir, seeds_dir, evolve_dir = out / "pretrain", out / "seeds", out / "evolve"
-    if "pretrain" in data:
-        plan.append(("pretrain", stage_args(group, "pretrain", data["pretrain"], preset_path)
-                     + ["--out", str(pretrain_dir)]))
-    if "seeds" in data:
-        seeds_options = dict(data["seeds"])
-        if seeds_options.get("init_policy") == PRETRAINED_SEED:
-            if "pretrain" not in data:
-                raise CliError(f"preset {preset_path}: [seeds] starts from {PRETRAINED_SEED!r} "
-                               f"but the preset has no [pretrain] table")
-            seeds_options["init_policy"] = str(pretrain_dir / "policy.safetensors")
-        plan.append(("seeds", stage_args(group, "seeds", seeds_options, preset_path)
-                     + ["--out", str(seeds_dir)]))
-    if "grow" in data:
-        grow = dict(data["grow"])
-        starts = grow.get("init_policy", [])
-        starts = [starts] if isinstance(starts, str) else list(starts)
-        if PRETRAINED_SEED in starts and "pretrain" not in data:
-            raise CliError(f"preset {preset_path}: [grow] starts from {PRETRAINED_SEED!r} but "
-                           f"the preset has no [pretrain] table")
-        if starts:
-            grow["init_policy"] = [str(pretrain_dir / "policy.safetensors")
-                                   if s == PRETRAINED_SEED else s for s in starts]
-        # The growth run directory reads like an evolve one: the later stages take it.
-        plan.append(("grow", stage_args(group, "grow", grow, preset_path)
-                     + ["--out", str(evolve_dir)]))
-    evolve = dict(data.get("evolve", {}))
-    seeds = evolve.get("seed_policy", [])
-    seeds = [seeds] if isinstance(seeds, str) else list(seeds)
-    if PRETRAINED_SEED in seeds and "pretrain" not in data:
-        raise CliError(f"preset {preset_path}: [evolve] seeds from {PRETRAINED_SEED!r} but the "
-                       f"preset has no [pretrain] table")
-    if SHAPED_SEEDS in seeds and "seeds" not in data:
-        raise CliError(f"preset {preset_path}: [evolve] seeds from {SHAPED_SEEDS!r} but the "
-                       f"preset has no [seeds] table")
-    stand_for = {PRETRAINED_SEED: str(pretrain_dir / "policy.safetensors"),
-                 SHAPED_SEEDS: str(seeds_dir)}
-    evolve["seed_policy"] = [stand_for.get(s, s) for s in seeds]
-    if "evolve" in data:
-        plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
-                     + ["--out", str(evolve_dir)]))
-    tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
-    plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
-        group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))
-    if "league" in data:
-        plan.append(("league", [str(evolve_dir)] + stage_args(
-            group, "league", data["league"], preset_path)))
-    plan.append(("render", [str(evolve_dir)] + stage_args(
-        group, "render", data.get("render", {}), preset_path)))
-    plan.append(("report", [str(evolve_dir), "--out", str(out / "report.html")]))
-
+    plan = _plan(group, data, preset_path, out)
     # Parse every stage's command line now, so a typo in the preset fails before an
     # hour of pretraining rather than after it.
     for stage, args in plan:
@@ -258,11 +207,72 @@ def run(
     if data.get("tags"):
         atomic_write_text(out / "tags.toml", "[tags]\n" + "".join(
             f"{k} = {v!r}\n" for k, v in data["tags"].items()))
+    _run_stages(group, plan, out, resume is not None)
+
+
+def _with_pretrained(refs, data: dict, table: str, pretrained: str, preset_path: Path) -> list:
+    """A stage's policy references with the pipeline's own pretrained policy in place of
+    PRETRAINED_SEED, which needs a [pretrain] table."""
+    refs = [refs] if isinstance(refs, str) else list(refs)
+    if PRETRAINED_SEED in refs and "pretrain" not in data:
+        raise CliError(f"preset {preset_path}: [{table}] starts from {PRETRAINED_SEED!r} but "
+                       f"the preset has no [pretrain] table")
+    return [pretrained if s == PRETRAINED_SEED else s for s in refs]
+
+
+def _plan(group, data: dict, preset_path: Path, out: Path) -> list[tuple[str, list[str]]]:
+    """Every stage the preset asks for, in order, with its command line."""
+    plan: list[tuple[str, list[str]]] = []
+    pretrain_dir, seeds_dir, evolve_dir = out / "pretrain", out / "seeds", out / "evolve"
+    pretrained = str(pretrain_dir / "policy.safetensors")
+    if "pretrain" in data:
+        plan.append(("pretrain", stage_args(group, "pretrain", data["pretrain"], preset_path)
+                     + ["--out", str(pretrain_dir)]))
+    if "seeds" in data:
+        seeds_options = dict(data["seeds"])
+        if "init_policy" in seeds_options:
+            seeds_options["init_policy"] = _with_pretrained(
+                seeds_options["init_policy"], data, "seeds", pretrained, preset_path)[0]
+        plan.append(("seeds", stage_args(group, "seeds", seeds_options, preset_path)
+                     + ["--out", str(seeds_dir)]))
+    if "grow" in data:
+        grow = dict(data["grow"])
+        if grow.get("init_policy"):
+            grow["init_policy"] = _with_pretrained(grow["init_policy"], data, "grow",
+                                                   pretrained, preset_path)
+        # The growth run directory reads like an evolve one: the later stages take it.
+        plan.append(("grow", stage_args(group, "grow", grow, preset_path)
+                     + ["--out", str(evolve_dir)]))
+    evolve = dict(data.get("evolve", {}))
+    seeds = _with_pretrained(evolve.get("seed_policy", []), data, "evolve", pretrained,
+                             preset_path)
+    if SHAPED_SEEDS in seeds and "seeds" not in data:
+        raise CliError(f"preset {preset_path}: [evolve] seeds from {SHAPED_SEEDS!r} but the "
+                       f"preset has no [seeds] table")
+    evolve["seed_policy"] = [str(seeds_dir) if s == SHAPED_SEEDS else s for s in seeds]
+    if "evolve" in data:
+        plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
+                     + ["--out", str(evolve_dir)]))
+    tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
+    plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
+        group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))
+    if "league" in data:
+        plan.append(("league", [str(evolve_dir)] + stage_args(
+            group, "league", data["league"], preset_path)))
+    plan.append(("render", [str(evolve_dir)] + stage_args(
+        group, "render", data.get("render", {}), preset_path)))
+    plan.append(("report", [str(evolve_dir), "--out", str(out / "report.html")]))
+    return plan
+
+
+def _run_stages(group, plan: list[tuple[str, list[str]]], out: Path, resume: bool) -> None:
+    """Each stage in turn, as its own command; a resumed pipeline keeps or resumes what
+    its stages finished."""
     timings = []
     started = time.perf_counter()
     for i, (stage, args) in enumerate(plan, 1):
         console.rule(f"[bold]stage {i}/{len(plan)}: qd {stage}")
-        if resume is not None:
+        if resume:
             resumed_args, what = _resumed(stage, args, out)
             console.print(f"resuming the pipeline: this stage {what}")
             if resumed_args is None:

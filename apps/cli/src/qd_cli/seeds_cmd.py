@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, List
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import TextColumn
 
-from qd_cli.common import CliError, console, discard_unstarted_run, parse_count, prepare_out_dir
+from qd_cli.common import (
+    CliError, console, discard_unstarted_run, format_count, interrupted, parse_count,
+    prepare_out_dir,
+    progress_bar, user_errors,
+)
 from qd_core.config import SeedsConfig, seed_pretrain_defaults
 
 # Defaults live in the config dataclasses; the options only show them.
@@ -59,7 +64,7 @@ def seeds(
     weight: SeedsOptions.weight = _SEEDS.weight,
     spread_target: SeedsOptions.spread_target = [],
     spread_weight: SeedsOptions.spread_weight = _SEEDS.spread_weight,
-    total_steps: SeedsOptions.total_steps = f"{_TRAIN.total_steps:g}".replace("e+0", "e"),
+    total_steps: SeedsOptions.total_steps = format_count(_TRAIN.total_steps),
     num_envs: SeedsOptions.num_envs = _TRAIN.num_envs,
     gradient_steps: SeedsOptions.gradient_steps = _TRAIN.gradient_steps,
     learning_rate: SeedsOptions.learning_rate = _TRAIN.learning_rate,
@@ -75,43 +80,40 @@ def seeds(
 
     Example: qd seeds --init-policy builtin:2s3z --target 0.05 --target 0.7 --out runs/seeds
     """
-    from dataclasses import replace
+    from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
 
-    from qd_core.grid import cell_index
-    from qmix_rl.checkpoint import CheckpointError
-    from qmix_rl.pretrain import TrainingDiverged
-    from qd_core.shaping import SEEDS_CONFIG_FILE, run_seeds
-
-    try:
-        steps = parse_count(total_steps, "--total-steps")
-        train = replace(_TRAIN, total_steps=steps, num_envs=num_envs,
-                        gradient_steps=gradient_steps, learning_rate=learning_rate,
-                        buffer_size=buffer_size, test_envs=test_envs, seed=seed)
+    with user_errors(CheckpointError):
+        train = replace(_TRAIN, total_steps=parse_count(total_steps, "--total-steps"),
+                        num_envs=num_envs, gradient_steps=gradient_steps,
+                        learning_rate=learning_rate, buffer_size=buffer_size,
+                        test_envs=test_envs, seed=seed)
         cfg = SeedsConfig(init_policy=init_policy, weight=weight, train=train,
                           targets=tuple(target) or _SEEDS.targets,
                           spread_targets=tuple(spread_target), spread_weight=spread_weight)
         cfg.validate()
-        from qmix_rl.checkpoint import load_policy_checkpoint
-
         load_policy_checkpoint(init_policy)  # a clear error before the directory is made
-    except CheckpointError as e:
-        raise CliError(str(e)) from None
-    except ValueError as e:
-        raise CliError(f"bad option: {e}") from None
     out = prepare_out_dir(out, overwrite)
-    k = len(cfg.targets)
     per_seed = train.num_updates * train.steps_per_update
     spread = f", spread weight {spread_weight:g}" if spread_target else ""
-    console.print(f"training {k} seeds from {init_policy} for {per_seed:,} "
+    console.print(f"training {len(cfg.targets)} seeds from {init_policy} for {per_seed:,} "
                   f"env steps each (all at once), shaping weight {weight:g}{spread}; "
                   f"writing to {out}")
-    columns = (
-        TextColumn("[progress.description]{task.description}"), BarColumn(),
-        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
-        TextColumn("{task.fields[rate]:,.0f} steps/s"), TimeElapsedColumn(), TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task("seeds", total=per_seed * k, rate=0.0)
+    rows = _seeds_with_progress(cfg, out, per_seed * len(cfg.targets))
+    for r in rows:
+        console.print(_seed_line(r))
+    console.print(f"done: {len(rows)} seeds in {out}; evolve from them with "
+                  f"`qd evolve --seed-policy {out}`")
+
+
+def _seeds_with_progress(cfg: SeedsConfig, out: Path, total: int) -> list[dict]:
+    from qd_core.shaping import SEEDS_CONFIG_FILE, run_seeds
+    from qmix_rl.checkpoint import CheckpointError
+    from qmix_rl.pretrain import TrainingDiverged
+
+    fields = (TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+              TextColumn("{task.fields[rate]:,.0f} steps/s"))
+    with progress_bar(*fields) as bar:
+        task = bar.add_task("seeds", total=total, rate=0.0)
 
         def on_progress(p):
             bar.update(task, completed=p.env_steps, rate=p.steps_per_second)
@@ -120,7 +122,7 @@ def seeds(
                               f"{p.steps_per_second:,.0f} steps/s, mean loss {p.loss:.4g}")
 
         try:
-            rows = run_seeds(cfg, out, on_progress)
+            return run_seeds(cfg, out, on_progress)
         except (TrainingDiverged, CheckpointError) as e:
             discard_unstarted_run(out, (SEEDS_CONFIG_FILE,))
             raise CliError(str(e)) from None
@@ -128,18 +130,18 @@ def seeds(
             bar.stop()
             gone = discard_unstarted_run(out, (SEEDS_CONFIG_FILE,))
             kept = f"nothing kept, {out} removed" if gone else "nothing kept"
-            console.print(f"[yellow]interrupted[/]: seeds are written only when all are "
-                          f"trained; {kept}; run the same command again")
-            raise typer.Exit(code=130) from None
+            raise interrupted(f"seeds are written only when all are trained; {kept}; run the "
+                              f"same command again") from None
+
+
+def _seed_line(r: dict) -> str:
     import jax.numpy as jnp
 
-    for r in rows:
-        cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
-        spread_goal = ("" if r["target_ally_spread"] == "" else
-                       f"target spread {r['target_ally_spread']:g} -> ")
-        console.print(f"seed {r['seed']}: target movement share {r['target_movement_share']:g} "
-                      f"-> {r['movement_share']:.2f}, {spread_goal}"
-                      f"spread {r['ally_spread']:.2f} (cell {cell}), test win rate "
-                      f"{100 * r['test_win_rate']:.1f}%")
-    console.print(f"done: {k} seeds in {out}; evolve from them with "
-                  f"`qd evolve --seed-policy {out}`")
+    from qd_core.grid import cell_index
+
+    cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
+    spread_goal = ("" if r["target_ally_spread"] == "" else
+                   f"target spread {r['target_ally_spread']:g} -> ")
+    return (f"seed {r['seed']}: target movement share {r['target_movement_share']:g} "
+            f"-> {r['movement_share']:.2f}, {spread_goal}spread {r['ally_spread']:.2f} (cell "
+            f"{cell}), test win rate {100 * r['test_win_rate']:.1f}%")

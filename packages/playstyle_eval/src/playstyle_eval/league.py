@@ -131,6 +131,31 @@ class Participant:
     tags: str = ""  # for the matrix's labels
 
 
+def league_entrants(rep, cells: Sequence[int], policies: Sequence[str], include_heuristic: bool,
+                    tags: dict[int, str]) -> tuple[list[Participant], list[Optional[TeamParams]]]:
+    """The league's teams: the elites of `cells` (labelled with `tags`), the checkpoints
+    `policies` (which must fit the repertoire's scenario and network), and JaxMARL's heuristic
+    if asked; with their parameters (None for the heuristic). Raises CheckpointError for a
+    checkpoint that does not fit, SideError where the two sides are not alike, ValueError for
+    a team named twice."""
+    from qmix_rl.checkpoint import load_policy_checkpoint
+    from smax_runtime.sides import check_mirrored
+
+    participants = [Participant(f"cell {c}", tags.get(c, "")) for c in cells]
+    params: list[Optional[TeamParams]] = [rep.elite(c) for c in cells]
+    for ref in policies:
+        ckpt = load_policy_checkpoint(ref, scenario=rep.spec.scenario, network=rep.network)
+        participants.append(Participant(str(ref)))
+        params.append(ckpt.params)
+    check_mirrored(make_two_sided_smax(rep.spec.scenario))  # both teams alike?
+    if len({p.name for p in participants}) < len(participants):
+        raise ValueError("a team is named twice; give each --policy once")
+    if include_heuristic:
+        participants.append(Participant(HEURISTIC))
+        params.append(None)
+    return participants, params
+
+
 def league_table(outcomes: np.ndarray, participants: Sequence[Participant],
                  rows: Sequence[int], columns: Sequence[int]) -> pd.DataFrame:
     """One row per ordered pair: the row participant's wins, losses and draws as team 0

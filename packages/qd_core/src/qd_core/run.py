@@ -76,6 +76,18 @@ def load_seed_policies(refs: Sequence[str], scenario: str,
     return params, network
 
 
+def seeds_and_network(refs: Sequence[str], scenario: str, sizes: dict[str, int]
+                      ) -> tuple[list[TeamParams], NetworkConfig]:
+    """The seed teams `refs` name and the network every genotype of the run has: the seeds'
+    own sizes, which fix it (a size in `sizes` that differs is a ValueError), or without
+    seeds `sizes` over NetworkConfig's defaults."""
+    seeds, network = load_seed_policies(refs, scenario)
+    if network is not None and any(getattr(network, k) != v for k, v in sizes.items()):
+        raise ValueError(f"the seed policy fixes the network sizes {network.__dict__}; drop "
+                         f"the size options or pass a seed policy with sizes {sizes}")
+    return seeds, network or NetworkConfig(**sizes)
+
+
 def read_run_config(run_dir: Path) -> tuple[EvolveConfig, dict]:
     path = Path(run_dir) / CONFIG_FILE
     if not path.is_file():
@@ -234,5 +246,5 @@ def run_evolution(
                 final=run.rows[-1], repertoire=str(out / REPERTOIRE_FILE))
 
 
-__all__ = ["run_evolution", "load_seed_policies", "read_run_config", "EvolveProgress",
+__all__ = ["run_evolution", "load_seed_policies", "seeds_and_network", "read_run_config", "EvolveProgress",
            "CheckpointError", "RepertoireError"]
