@@ -41,6 +41,8 @@ from qmix_rl.replay import Segment, add, sample
 from timing import timed_in_one_call
 
 
+_E = EmitterConfig()  # the defaults are the configs' own
+
 def peak_gib() -> float:
     """Peak resident memory so far (Linux's VmHWM, which `reset_peak` can lower)."""
     try:
@@ -100,13 +102,13 @@ def level_usage(buffer, levels, batch: int, draws: int = 100) -> list[float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--hidden-size", type=int, default=256)
-    ap.add_argument("--num-envs", type=int, default=16)
-    ap.add_argument("--pg-offspring", type=int, default=3)
-    ap.add_argument("--ga-offspring", type=int, default=2)
-    ap.add_argument("--gradient-steps", type=int, default=10)
-    ap.add_argument("--minibatch-episodes", type=int, default=32)
-    ap.add_argument("--buffer-episodes", type=int, default=4000)
+    ap.add_argument("--hidden-size", type=int, default=NetworkConfig().hidden_size)
+    ap.add_argument("--num-envs", type=int, default=EvolveConfig().num_envs)
+    ap.add_argument("--pg-offspring", type=int, default=_E.pg_offspring)
+    ap.add_argument("--ga-offspring", type=int, default=_E.ga_offspring)
+    ap.add_argument("--gradient-steps", type=int, default=_E.gradient_steps)
+    ap.add_argument("--minibatch-episodes", type=int, default=_E.minibatch_episodes)
+    ap.add_argument("--buffer-episodes", type=int, default=_E.buffer_episodes)
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--replay-from", type=Path, default=None)
     ap.add_argument("--no-packing", action="store_true")

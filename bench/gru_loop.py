@@ -18,6 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from qmix_rl.config import NetworkConfig
 from qmix_rl.gru import gru_layer
 
 SEQUENCES_PER_CALL = 4
@@ -55,7 +56,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=128)
     ap.add_argument("--batch", type=int, default=160, help="32 segments x 5 agents")
-    ap.add_argument("--hidden-size", type=int, default=256)
+    ap.add_argument("--hidden-size", type=int, default=NetworkConfig().hidden_size)
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     t, b, h = a.steps, a.batch, a.hidden_size

@@ -42,19 +42,21 @@ from smax_runtime.env import ENV_KWARGS
 from timing import warm_pretraining_loop
 
 
+_P = PretrainConfig()  # the defaults are the config's own
+
 def add_config_args(ap: argparse.ArgumentParser) -> None:
     """The script's path and the configuration options, shared with jaxmarl_curve.py; the
     defaults are the thesis configuration."""
     ap.add_argument("--qmix-script", type=Path, required=True,
                     help="JaxMARL's baselines/QLearning/qmix_rnn.py")
-    ap.add_argument("--scenario", default="2s3z")
-    ap.add_argument("--hidden-size", type=int, default=256)
-    ap.add_argument("--num-envs", type=int, default=16)
-    ap.add_argument("--rollout-steps", type=int, default=128)
-    ap.add_argument("--gradient-steps", type=int, default=8)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--buffer-size", type=int, default=5000)
-    ap.add_argument("--learning-rate", type=float, default=5e-5)
+    ap.add_argument("--scenario", default=_P.scenario)
+    ap.add_argument("--hidden-size", type=int, default=_P.network.hidden_size)
+    ap.add_argument("--num-envs", type=int, default=_P.num_envs)
+    ap.add_argument("--rollout-steps", type=int, default=_P.rollout_steps)
+    ap.add_argument("--gradient-steps", type=int, default=_P.gradient_steps)
+    ap.add_argument("--batch-size", type=int, default=_P.batch_size)
+    ap.add_argument("--buffer-size", type=int, default=_P.buffer_size)
+    ap.add_argument("--learning-rate", type=float, default=_P.learning_rate)
 
 
 def load_reference(path: Path):

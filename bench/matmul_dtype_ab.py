@@ -24,12 +24,14 @@ from timing import warm_pretraining_loop
 DTYPES = ("float32", "bfloat16")
 
 
+_P = PretrainConfig()  # the defaults are the config's own
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--scenario", default="2s3z")
-    ap.add_argument("--hidden-size", type=int, default=256)
-    ap.add_argument("--gradient-steps", type=int, default=8)
-    ap.add_argument("--learning-rate", type=float, default=5e-5)
+    ap.add_argument("--scenario", default=_P.scenario)
+    ap.add_argument("--hidden-size", type=int, default=_P.network.hidden_size)
+    ap.add_argument("--gradient-steps", type=int, default=_P.gradient_steps)
+    ap.add_argument("--learning-rate", type=float, default=_P.learning_rate)
     ap.add_argument("--updates", type=int, default=2, help="updates per timed call")
     ap.add_argument("--rounds", type=int, default=4)
     a = ap.parse_args()

@@ -29,14 +29,16 @@ from qmix_rl.train import gradient_updates, make_optimizer
 from timing import timed_in_one_call, warm_pretraining_loop
 
 
+_P = PretrainConfig()  # the defaults are the config's own
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--scenario", default="2s3z")
-    ap.add_argument("--hidden-size", type=int, default=256)
-    ap.add_argument("--num-envs", type=int, default=16)
-    ap.add_argument("--gradient-steps", type=int, default=8)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--buffer-size", type=int, default=5000)
+    ap.add_argument("--scenario", default=_P.scenario)
+    ap.add_argument("--hidden-size", type=int, default=_P.network.hidden_size)
+    ap.add_argument("--num-envs", type=int, default=_P.num_envs)
+    ap.add_argument("--gradient-steps", type=int, default=_P.gradient_steps)
+    ap.add_argument("--batch-size", type=int, default=_P.batch_size)
+    ap.add_argument("--buffer-size", type=int, default=_P.buffer_size)
     ap.add_argument("--updates", type=int, default=5)
     ap.add_argument("--matmul-dtype", default="auto", choices=MATMUL_DTYPES)
     a = ap.parse_args()

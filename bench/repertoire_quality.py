@@ -69,13 +69,13 @@ def main() -> None:
     ap.add_argument("--budget-s", type=float, default=240.0)
     ap.add_argument("--checkpoints", type=int, default=3)
     ap.add_argument("--reeval-envs", type=int, default=512)
-    ap.add_argument("--batch-size", type=int, default=5)
-    ap.add_argument("--pg-offspring", type=int, default=3)
-    ap.add_argument("--random-init", type=int, default=5)
-    ap.add_argument("--num-envs", type=int, default=16, help="scoring envs per offspring")
+    ap.add_argument("--batch-size", type=int, default=EmitterConfig().batch_size)
+    ap.add_argument("--pg-offspring", type=int, default=EmitterConfig().pg_offspring)
+    ap.add_argument("--random-init", type=int, default=EvolveConfig().random_init)
+    ap.add_argument("--num-envs", type=int, default=EvolveConfig().num_envs, help="scoring envs per offspring")
     ap.add_argument("--rescore-every", type=int, default=0,
                     help="iterations between re-scorings of every elite (0: never)")
-    ap.add_argument("--rescore-envs", type=int, default=32)
+    ap.add_argument("--rescore-envs", type=int, default=EvolveConfig().rescore_envs)
     ap.add_argument("--confirm-envs", type=int, default=0,
                     help="envs an offspring that would take a cell is scored on again (0: never)")
     ap.add_argument("--pg-parents", choices=PG_PARENTS, default=EmitterConfig().pg_parents)
