@@ -39,6 +39,29 @@ def _free_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+    _check_memory_mappings()
+
+
+def _memory_mappings() -> tuple[int, int]:
+    """This process's memory mappings and the kernel's limit on them (Linux; else 0, 0)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            count = sum(1 for _ in maps)
+        with open("/proc/sys/vm/max_map_count") as limit:
+            return count, int(limit.read())
+    except OSError:
+        return 0, 0
+
+
+def _check_memory_mappings() -> None:
+    """Fail the module that leaves the process with more than half the kernel's mappings: the
+    suite once crashed inside XLA's compile when compiled programs accumulated to the limit,
+    in whichever test came next, far from the cause."""
+    count, limit = _memory_mappings()
+    if limit and count > limit // 2:
+        pytest.fail(f"{count:,} memory mappings after this module's compiled programs were "
+                    f"freed, over half of vm.max_map_count ({limit:,}): something keeps "
+                    f"compiled programs alive across modules", pytrace=False)
 
 
 TINY_NET = NetworkConfig(hidden_size=32, mixer_embed_dim=8, mixer_hypernet_hidden=16)
