@@ -22,13 +22,6 @@ if _JAX_CACHE is None:
     atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-# The suite's programs are tiny and each runs for seconds, so their compile time is most of
-# the suite's: LLVM at -O0 compiles them 2-3x faster (a MAP-Elites run's test: 59 s instead of
-# 158 s) and leaves the numbers alone, since XLA emits no fast-math flags for LLVM to use.
-# Subprocesses inherit it; a run of the product compiles at the default level.
-os.environ["XLA_FLAGS"] = " ".join(
-    [f for f in os.environ.get("XLA_FLAGS", "").split() if "backend_optimization_level" not in f]
-    + ["--xla_backend_optimization_level=0"])
 os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 import jax  # noqa: E402
