@@ -23,6 +23,14 @@ if _JAX_CACHE is None:
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+# Most of the suite's time is XLA compiling tiny programs that then run for seconds; LLVM's
+# optimisation level 1 instead of XLA's default 2 takes less of it. Level 0 took a third off
+# the whole suite but changes floating-point results (the renderer's replay then differs from
+# the rollout by one ulp), so the tests would no longer check the code users run; level 1
+# leaves them exact. Subprocesses inherit it; the product compiles at the default level.
+os.environ["XLA_FLAGS"] = " ".join(
+    [f for f in os.environ.get("XLA_FLAGS", "").split() if "backend_optimization_level" not in f]
+    + ["--xla_backend_optimization_level=1"])
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

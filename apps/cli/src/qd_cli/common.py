@@ -6,6 +6,7 @@ import os
 import shutil
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -85,6 +86,11 @@ def discard_unstarted_run(out: Path, written: tuple[str, ...]) -> bool:
     except OSError:
         return False
     return True
+
+
+# Options several commands share, with one help text.
+RunDirOption = Annotated[Path, typer.Option(help="Run directory to write.")]
+OverwriteOption = Annotated[bool, typer.Option(help="Replace an existing --out.")]
 
 
 # Where `qd pretrain` and `qd evolve` run: options shared by both, free on --resume (the

@@ -11,6 +11,7 @@ import typer
 from rich.progress import TextColumn
 
 from qd_cli.common import (
+    RunDirOption, OverwriteOption,
     DEVICE_OPTIONS, CliError, console, coordinator_option, describe_mesh, devices_option,
     discard_unstarted_run, flags_given, format_count, interrupted, num_processes_option,
     on_command_line, open_devices, parse_count, prepare_out_dir, process_id_option,
@@ -105,12 +106,10 @@ class EvolveOptions:
         help="Iterations between resumable checkpoints.")]
     chunk_iterations = Annotated[int, typer.Option(
         help="Iterations per compiled call (progress).")]
-    out = Annotated[Path, typer.Option(
-        help="Run directory to write.")]
+    out = RunDirOption
     resume = Annotated[Optional[Path], typer.Option(
         help="Continue the run in this directory.")]
-    overwrite = Annotated[bool, typer.Option(
-        help="Replace an existing --out.")]
+    overwrite = OverwriteOption
 
 
 def evolve(

@@ -8,6 +8,7 @@ from typing import Annotated, List, Optional
 import typer
 
 from qd_cli.common import (
+    RunDirOption, OverwriteOption,
     CliError, console, format_count, interrupted, parse_count, prepare_out_dir, user_errors,
 )
 from qd_core.config import GrowthConfig
@@ -43,10 +44,8 @@ class GrowOptions:
         help="Rounds a cell is aimed at, at most.")]
     seed = Annotated[int, typer.Option(
         help="PRNG seed: same seed and options, same files.")]
-    out = Annotated[Path, typer.Option(
-        help="Run directory to write.")]
-    overwrite = Annotated[bool, typer.Option(
-        help="Replace an existing --out.")]
+    out = RunDirOption
+    overwrite = OverwriteOption
     resume = Annotated[Optional[Path], typer.Option(
         help="Continue this killed or interrupted growth run (its options are kept).")]
 

@@ -9,6 +9,7 @@ import typer
 from rich.progress import TextColumn
 
 from qd_cli.common import (
+    RunDirOption, OverwriteOption,
     DEVICE_OPTIONS, CliError, console, coordinator_option, describe_mesh, devices_option,
     discard_unstarted_run, flags_given, format_count, interrupted, num_processes_option,
     open_devices, parse_count, prepare_out_dir, process_id_option, progress_bar, user_errors,
@@ -53,10 +54,8 @@ class PretrainOptions:
         help="Share of training between tests.")]
     test_envs = Annotated[int, typer.Option(
         help="Envs per test (one episode each).")]
-    out = Annotated[Path, typer.Option(
-        help="Run directory to write.")]
-    overwrite = Annotated[bool, typer.Option(
-        help="Replace an existing --out.")]
+    out = RunDirOption
+    overwrite = OverwriteOption
     resume = Annotated[Optional[Path], typer.Option(
         help=("Continue the unfinished run in this directory from its last saved test, with the"
               " run's own config (no other option but the device options may be given)."))]

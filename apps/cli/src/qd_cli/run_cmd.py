@@ -28,7 +28,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from qd_cli.common import CliError, console, flags_given, prepare_out_dir
+from qd_cli.common import OverwriteOption, CliError, console, flags_given, prepare_out_dir
 
 PRESET_DIR = Path(__file__).parent / "presets"
 STAGES = ("pretrain", "seeds", "evolve", "grow", "reevaluate", "league", "render")
@@ -147,8 +147,7 @@ class RunOptions:
         help="Bundled preset (demo, hour, gpu, thesis) or a TOML file.")]
     out = Annotated[Optional[Path], typer.Option(
         help="Directory for every stage's files; default runs/<preset name>.")]
-    overwrite = Annotated[bool, typer.Option(
-        help="Replace an existing --out.")]
+    overwrite = OverwriteOption
     show_preset = Annotated[Optional[str], typer.Option(
         help="Print this preset's file (to copy and edit) and exit.")]
     resume = Annotated[Optional[Path], typer.Option(

@@ -10,6 +10,7 @@ import typer
 from rich.progress import TextColumn
 
 from qd_cli.common import (
+    OverwriteOption,
     CliError, console, discard_unstarted_run, format_count, interrupted, parse_count,
     prepare_out_dir,
     progress_bar, user_errors,
@@ -54,8 +55,7 @@ class SeedsOptions:
         help="PRNG seed: same seed and options, same seeds.")]
     out = Annotated[Path, typer.Option(
         help="Directory to write.")]
-    overwrite = Annotated[bool, typer.Option(
-        help="Replace an existing --out.")]
+    overwrite = OverwriteOption
 
 
 def seeds(
