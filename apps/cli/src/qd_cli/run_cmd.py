@@ -140,8 +140,8 @@ def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]
 
 
 class RunOptions:
-    """The options of `qd run`: type and help; the defaults, which the
-    config dataclasses hold, are in the signature."""
+    """The options of `qd run`: type and help; the defaults are in the signature (each stage's
+    settings come from the preset)."""
 
     preset = Annotated[str, typer.Option(
         help="Bundled preset (demo, hour, gpu, thesis) or a TOML file.")]
