@@ -12,7 +12,8 @@ from conftest import TINY_NET, tiny_config
 from qd_core.config import EmitterConfig, EvolveConfig, GrowthConfig
 from qd_core.growth import (
     GROW_STATE_FILE, LINEAGE_FILE, PLACEMENT_COLUMNS, PLACEMENT_FILE, SEED_PLACEMENT_FILE,
-    PlacedTeam, _round_population, choose_targets, neighbours, played_view, round_dir,
+    TARGETS_FILE, PlacedTeam, _round_population, choose_targets, neighbours, played_view,
+    round_dir,
     run_growth,
 )
 from qd_core.grid import grid_centroids
@@ -117,8 +118,8 @@ def tiny_growth(policy) -> GrowthConfig:
     # strong_win_rate 0: an untrained team counts as strong, so that targets exist.
     return GrowthConfig(
         init_policies=(str(policy),), rounds=2, seeds_per_round=2, placement_envs=8,
-        strong_win_rate=0.0, evolve_iterations=2,
-        seeds=SeedsConfig(train=tiny_config(num_envs=4, total_steps=4 * 32 * 2,
+        strong_win_rate=0.0, evolve_iterations=2, path_snapshots=1,
+        seeds=SeedsConfig(train=tiny_config(num_envs=4, total_steps=4 * 32 * 2, batch_size=4,
                                             buffer_size=16, test_envs=8)),
         evolve=EvolveConfig(num_envs=4, confirm_envs=4, random_init=0, checkpoint_every=1,
                             chunk_iterations=1, network=TINY_NET,
@@ -156,7 +157,9 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     lineage = pd.read_csv(out / LINEAGE_FILE, keep_default_na=False)
     assert sorted(lineage["cell"]) == sorted(int(c) for c in rep.cells())
     origins = set(lineage["origin"])
-    assert origins <= {"round 0 seed 0", "round 0 seed 1", "round 1 seed 0", "round 1 seed 1"} \
+    seeds_and_snapshots = {f"round {r} seed {i}{at}" for r in (0, 1) for i in (0, 1)
+                           for at in ("", " at 128 steps")}
+    assert origins <= seeds_and_snapshots \
         | {str(p) for p in pd.read_csv(round_dir(out, 0) / "placement.csv")["label"]}
     targets = pd.read_csv(round_dir(out, 1) / "targets.csv")
     assert targets["start"].str.startswith("round 0 cell ").all()
@@ -183,6 +186,46 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     assert "Lineage" in page
     for r in lineage.to_dict("records"):
         assert f"<td>{r['origin']}</td>" in page
+
+
+def test_snapshots_along_a_seeds_training_are_placed_and_leave_the_seeds_unchanged(
+        grown, tiny_policy, tmp_path):
+    """Round 0 kept each seed halfway through its training (path_snapshots=1): the snapshots
+    are other teams than the seeds and their start, play the placement's battles beside the
+    seeds, and training the same seeds without snapshots gives the same seeds, bit for bit."""
+    from dataclasses import replace
+
+    from qd_core.shaping import PATH_FILE, run_seeds
+
+    out, _ = grown
+    seeds_dir = round_dir(out, 0) / "seeds"
+    path = pd.read_csv(seeds_dir / PATH_FILE)
+    assert path[["seed", "snapshot", "env_steps"]].values.tolist() == [[0, 0, 128], [1, 0, 128]]
+    placed = pd.read_csv(round_dir(out, 0) / SEED_PLACEMENT_FILE)
+    assert placed["label"].tolist() == ["round 0 seed 0", "round 0 seed 1",
+                                        "round 0 seed 0 at 128 steps",
+                                        "round 0 seed 1 at 128 steps"]
+    start = load_policy_checkpoint(tiny_policy).params
+    flat = lambda p: np.concatenate([np.ravel(x) for x in jax.tree.leaves(p)])  # noqa: E731
+    halfway = load_policy_checkpoint(seeds_dir / path["file"][0]).params
+    end = load_policy_checkpoint(seeds_dir / "seed_0.safetensors").params
+    assert not np.array_equal(flat(halfway), flat(start))
+    assert not np.array_equal(flat(halfway), flat(end))
+
+    cfg = tiny_growth(tiny_policy)
+    targets = pd.read_csv(round_dir(out, 0) / TARGETS_FILE)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    run_seeds(replace(cfg.seeds, init_policy=str(tiny_policy),
+                      targets=tuple(targets["target_movement_share"]),
+                      spread_targets=tuple(targets["target_ally_spread"]),
+                      train=replace(cfg.seeds.train, seed=0)),
+              plain, starts=[start] * len(targets), start_labels=list(targets["start"]))
+    assert not (plain / PATH_FILE).exists()
+    for i in range(len(targets)):
+        a, b = (load_policy_checkpoint(d / f"seed_{i}.safetensors").params
+                for d in (seeds_dir, plain))
+        assert flat(a).tobytes() == flat(b).tobytes()
 
 
 def test_placement_scores_a_shaped_seed_unshaped(grown, team_env):

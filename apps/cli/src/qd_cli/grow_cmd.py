@@ -34,6 +34,9 @@ class GrowOptions:
         help="Shaping env steps per seed.")]
     iterations = Annotated[int, typer.Option(
         help="MAP-Elites iterations per round.")]
+    path_snapshots = Annotated[int, typer.Option(
+        help=("Teams kept along each seed's training, evenly spaced, placed with the seeds: "
+              "the strong cells a seed passes on its way count too (0: only where it ends)."))]
     placement_envs = Annotated[int, typer.Option(
         help="Fresh envs each team is placed on per round.")]
     strong_win_rate = Annotated[float, typer.Option(
@@ -58,6 +61,7 @@ def grow(
     seeds_per_round: GrowOptions.seeds_per_round = _D.seeds_per_round,
     seed_steps: GrowOptions.seed_steps = format_count(_D.seeds.train.total_steps),
     iterations: GrowOptions.iterations = _D.evolve_iterations,
+    path_snapshots: GrowOptions.path_snapshots = _D.path_snapshots,
     placement_envs: GrowOptions.placement_envs = _D.placement_envs,
     strong_win_rate: GrowOptions.strong_win_rate = _D.strong_win_rate,
     reach: GrowOptions.reach = _D.reach,
@@ -102,7 +106,7 @@ def _new_config(o: dict) -> GrowthConfig:
             init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
             seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
-                                 "placement_envs", "strong_win_rate", "reach", "max_attempts",
+                                 "path_snapshots", "placement_envs", "strong_win_rate", "reach", "max_attempts",
                                  "seed")})
         cfg.validate()
         starting_teams(cfg.init_policies)  # a clear error before the directory is made

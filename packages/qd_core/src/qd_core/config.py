@@ -261,6 +261,9 @@ class GrowthConfig:
     evolve_iterations: int = 60  # MAP-Elites iterations per round
     reach: float = 1.5
     max_attempts: int = 2
+    # Teams kept along each seed's training (qd_core.shaping.run_seeds): a seed passes
+    # through cells on its way to its target, and the strong teams it passed count too.
+    path_snapshots: int = 4
     placement_envs: int = 128
     strong_win_rate: float = 0.8
     seed: int = 0
@@ -277,6 +280,8 @@ class GrowthConfig:
                      "evolve_iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.path_snapshots < 0:
+            raise ValueError(f"path_snapshots must be >= 0, got {self.path_snapshots}")
         if self.budget_minutes < 0:
             raise ValueError(f"budget_minutes must be >= 0 (0: none), got {self.budget_minutes}")
         if self.reach < 1:
@@ -311,6 +316,7 @@ class GrowthConfig:
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown growth settings: {sorted(unknown)}")
+        d.setdefault("path_snapshots", 0)  # a run recorded without the setting took none
         seeds = dict(d.pop("seeds"))
         seeds["train"] = PretrainConfig.from_dict(seeds["train"])
         return cls(seeds=SeedsConfig(**seeds), evolve=EvolveConfig.from_dict(d.pop("evolve")),

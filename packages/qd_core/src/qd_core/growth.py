@@ -14,8 +14,11 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
 3. **shape**: one seed per target is trained from its start team toward the target cell's
    centre, with qd_core.shaping's bonus on both descriptors. Winning pulls a team back
    toward how it played, so the shaping target overshoots the cell: start + `reach` x
-   (centre - start), clipped to [0, 1]. All seeds train at once, vmapped (`seeds/`);
-4. **evolve**: the seeds play the placement's battles too (`seed_placement.csv`), and
+   (centre - start), clipped to [0, 1]. All seeds train in one program (`seeds/`), and
+   each is also kept at `path_snapshots` evenly spaced points of its training
+   (`seeds/path/`): on its way a seed passes through other cells, strong in some;
+4. **evolve**: the seeds and their snapshots play the placement's battles too
+   (`seed_placement.csv`), and
    MAP-Elites (Iso+LineDD by default) starts from one team per cell where they play, the
    repertoire's and the seeds' together, the stronger kept: a seed then meets only the
    strongest team of its own cell, not every elite whose few scoring battles happen to
@@ -248,6 +251,23 @@ def _round_population(rdir: Path, teams: list[TeamParams], labels: list[str]):
     return [teams[i] for i in keep], [labels[i] for i in keep]
 
 
+def round_seeds(seeds_dir: Path, r: int, scenario: str, network: NetworkConfig):
+    """Round `r`'s seeds, then the snapshots along their training (path.csv, if any): the
+    teams, their labels and, per team, (seed index, env steps trained; None at the end)."""
+    from qd_core.shaping import PATH_FILE
+
+    teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
+    labels = [f"round {r} seed {i}" for i in range(len(teams))]
+    where: list = [(i, None) for i in range(len(teams))]
+    if (seeds_dir / PATH_FILE).is_file():
+        for row in _read_csv(seeds_dir / PATH_FILE):
+            team, _ = load_seed_policies([str(seeds_dir / row["file"])], scenario, network)
+            teams += team
+            labels.append(f"round {r} seed {row['seed']} at {int(row['env_steps']):,} steps")
+            where.append((int(row["seed"]), int(row["env_steps"])))
+    return teams, labels, where
+
+
 def _read_csv(path: Path) -> list[dict]:
     import csv
 
@@ -358,7 +378,7 @@ class _Growth:
             train=replace(cfg.seeds.train, seed=cfg.seed * 1000 + r))
         run_seeds(seeds_cfg, seeds_dir, self.seed_progress,
                   starts=[by_label[x["start"]] for x in rows],
-                  start_labels=[x["start"] for x in rows])
+                  start_labels=[x["start"] for x in rows], snapshots=cfg.path_snapshots)
         self.done(r, "shape")
         seeds = _read_csv(seeds_dir / SEEDS_FILE)
         self.report(r, "shape", "; ".join(
@@ -368,8 +388,7 @@ class _Growth:
 
     def evolve(self, r: int, rdir: Path, seeds_dir: Path, teams, team_labels) -> None:
         cfg, scenario, network = self.cfg, self.scenario, self.network
-        seed_teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
-        seed_labels = [f"round {r} seed {i}" for i in range(len(seed_teams))]
+        seed_teams, seed_labels, _ = round_seeds(seeds_dir, r, scenario, network)
         if not (rdir / SEED_PLACEMENT_FILE).is_file():
             # The round's placement key: the seeds play the teams' battles.
             placed_seeds = place_teams(seed_teams, seed_labels, [-1] * len(seed_teams),
@@ -387,7 +406,8 @@ class _Growth:
         kept_seeds = sum(label in seed_labels for label in population_labels)
         self.report(r, "evolve", f"MAP-Elites from {len(population)} teams, one per cell "
                                  f"where they play ({kept_seeds} of the {len(seed_teams)} "
-                                 f"seeds), {cfg.evolve_iterations:,} iterations")
+                                 f"seeds and their snapshots), "
+                                 f"{cfg.evolve_iterations:,} iterations")
         summary = run_evolution(cfg.evolve_config(r, TeamEnv(scenario).spec.max_steps),
                                 evolve_dir, seeds=population, seed_refs=population_labels,
                                 on_progress=self.evolve_progress, resume=continuing)
@@ -479,22 +499,21 @@ def _finish(out: Path, cfg: GrowthConfig, last: int, network: NetworkConfig,
 def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str],
                   initial: list[TeamParams], scenario: str) -> None:
     """lineage.csv: per elite of the run's repertoire, its nearest origin (a starting team or
-    a seed of any round) by the Euclidean distance between all parameters, and for a seed
-    the team it was trained from and the cell it was aimed at."""
-    from qmix_rl.checkpoint import policy_files
-
+    a seed of any round or a snapshot along its training) by the Euclidean distance between
+    all parameters, and for a seed the team it was trained from and the cell it was aimed
+    at."""
     origins, info = [], []
     for team, label in zip(initial, labels):
         origins.append(team)
         info.append(dict(origin=label, origin_round="", start="", target_cell=""))
     for r in range(last + 1):
-        seeds_dir = round_dir(out, r) / "seeds"
         targets = _read_csv(round_dir(out, r) / TARGETS_FILE)
-        for i, path in enumerate(policy_files(seeds_dir)):
-            team, _ = load_seed_policies([str(path)], scenario, network)
-            origins.append(team[0])
-            info.append(dict(origin=f"round {r} seed {i}", origin_round=r,
-                             start=targets[i]["start"], target_cell=targets[i]["target_cell"]))
+        teams, seed_labels, where = round_seeds(round_dir(out, r) / "seeds", r, scenario,
+                                                network)
+        for team, label, (i, _) in zip(teams, seed_labels, where):
+            origins.append(team)
+            info.append(dict(origin=label, origin_round=r, start=targets[i]["start"],
+                             target_cell=targets[i]["target_cell"]))
     flat = np.stack([np.concatenate([np.ravel(x) for x in jax.tree.leaves(o)]) for o in origins])
     rep = load_repertoire(out)
     rows = []

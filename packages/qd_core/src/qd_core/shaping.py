@@ -16,15 +16,18 @@ The QD emitter's aimed offspring (qd_core.aiming) get the same bonus on replayed
 from their stored actions and world states (`stored_behaviour_bonus`).
 
 Shaping changes how a seed is *trained* only: the seeds are ordinary teams, scored and
-judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train at
-once, vmapped over targets, in one compiled program; each has its own envs, replay buffer and
-optimiser, and starts from the same `init_policy`.
+judged by MAP-Elites with the unshaped fitness like every other genotype. All seeds train in
+one compiled program, one after another within each chunk of updates; each has its own envs,
+replay buffer and optimiser, and starts from `init_policy` (or its own start team).
+
+A seed's training passes through other cells on its way: `run_seeds(..., snapshots=n)` also
+keeps each seed's team at n evenly spaced points of its training (`path/`), so that growth
+can take the strong teams it passed as well as the one it ended with.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Optional, Sequence
@@ -38,6 +41,7 @@ from smax_runtime.devices import make_mesh
 from smax_runtime.env import TeamEnv
 from smax_runtime.fileio import atomic_write_csv, atomic_write_text
 from smax_runtime.memory import release_free_memory
+from smax_runtime.runloop import ChunkSchedule, RateMeter, run_chunks
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
 from qmix_rl.rollout import (
@@ -219,7 +223,10 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
 
     @jax.jit
     def run_updates(states: TrainState, n):
-        states, metrics = jax.vmap(trainer.run_updates, in_axes=(0, None))(states, n)
+        # One seed after another, not vmapped: each seed's loop is already batched over its
+        # envs and replay minibatch, and XLA's CPU batched matmuls of a vmapped loop are
+        # slower than the plain ones (bench/seed_throughput.py).
+        states, metrics = jax.lax.map(lambda ts: trainer.run_updates(ts, n), states)
         loss = metrics.loss_sum / jnp.maximum(metrics.trained_updates, 1)
         return states, loss
 
@@ -249,8 +256,31 @@ SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", 
                  "movement_share", "ally_spread")
 
 
+PATH_DIR = "path"
+PATH_FILE = "path.csv"
+PATH_COLUMNS = ("seed", "snapshot", "env_steps", "file")
+
+
 def seed_file(i: int) -> str:
     return f"seed_{i}.safetensors"
+
+
+def snapshot_file(i: int, j: int) -> str:
+    return f"{PATH_DIR}/seed_{i}_snapshot_{j}.safetensors"
+
+
+def _write_path(out: Path, path: list, k: int, spec, cfg: SeedsConfig) -> None:
+    """Every seed's snapshots (`run_seeds`' `snapshots`) and path.csv, which lists them."""
+    (out / PATH_DIR).mkdir(exist_ok=True)
+    rows = []
+    for j, (steps, params) in enumerate(path):
+        for i in range(k):
+            name = snapshot_file(i, j)
+            save_policy(out / name, jax.tree.map(lambda x, i=i: x[i], params), spec,
+                        cfg.train.network, cfg.train.to_dict(),
+                        extra={"behaviour_target": cfg.targets[i], "env_steps": steps})
+            rows.append(dict(seed=i, snapshot=j, env_steps=steps, file=name))
+    atomic_write_csv(out / PATH_FILE, PATH_COLUMNS, rows)
 
 
 @dataclass
@@ -263,14 +293,17 @@ class SeedsProgress:
 
 def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None] = lambda p: None,
               progress_chunks: int = 10, starts: Optional[Sequence[TeamParams]] = None,
-              start_labels: Optional[Sequence[str]] = None) -> list[dict]:
+              start_labels: Optional[Sequence[str]] = None, snapshots: int = 0) -> list[dict]:
     """Train one seed per target from `cfg.init_policy` and write into `out` (which must
     exist) seed_<i>.safetensors, seeds.csv (target, test win rate and descriptors of each
     seed on `train.test_envs` plain envs) and config.json. Nothing but config.json exists
     before training ends; every file is written atomically. Returns the seeds.csv rows.
 
     `starts` (one team per target, of `cfg.init_policy`'s scenario and sizes) trains each
-    seed from its own team instead, and `start_labels` names them in each seed's file."""
+    seed from its own team instead, and `start_labels` names them in each seed's file.
+    `snapshots` > 0 also keeps every seed's team after each 1/(snapshots + 1) of its
+    updates, in path/ (`path.csv` lists them; written before seeds.csv). Taking them does not
+    change the seeds: the updates are the same, only stopped more often."""
     out = Path(out)
     base = load_policy_checkpoint(cfg.init_policy)
     cfg = replace(cfg, train=replace(cfg.train, scenario=base.spec.scenario,
@@ -297,19 +330,34 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     release_free_memory()
 
     per_update = cfg.train.steps_per_update * k
-    chunk = max(1, trainer.num_updates // progress_chunks)
-    done, start = 0, time.perf_counter()
-    while done < trainer.num_updates:
-        n = min(chunk, trainer.num_updates - done)
-        states, loss = run_updates(states, n)
-        done += n
-        loss = np.asarray(loss)
+    total = trainer.num_updates
+    every = total // (snapshots + 1) if snapshots else total
+    if every < 1:
+        raise ValueError(f"{snapshots} snapshots need at least {snapshots + 1} updates per "
+                         f"seed; train longer or take fewer")
+    schedule = ChunkSchedule(total, every, max(1, total // progress_chunks))
+    meter, path = RateMeter(0, per_update), []
+    run = {"states": states, "loss": None}
+
+    def advance(n: int) -> None:
+        run["states"], loss = run_updates(run["states"], n)
+        run["loss"] = loss = np.asarray(loss)
         if not np.all(np.isfinite(loss)):
             raise TrainingDiverged(f"a seed's QMIX loss became {loss.tolist()}; nothing was "
                                    f"kept. Try a lower --learning-rate or --weight.")
-        on_progress(SeedsProgress(done * per_update, trainer.num_updates * per_update,
-                                  done * per_update / max(time.perf_counter() - start, 1e-9),
-                                  float(np.mean(loss))))
+
+    def at_boundary(done: int) -> None:
+        if done % every == 0 and len(path) < snapshots:
+            path.append((done * cfg.train.steps_per_update, jax.device_get(run["states"].params)))
+
+    def after_chunk(done: int, boundary: bool) -> None:
+        on_progress(SeedsProgress(done * per_update, total * per_update, meter.rate(done),
+                                  float(np.mean(run["loss"]))))
+
+    run_chunks(schedule, 0, advance, at_boundary, after_chunk)
+    states = run["states"]
+    if path:
+        _write_path(out, path, k, team_env.spec, cfg)
     won, desc = jax.device_get(trainer.evaluate(states.params, k_test))
     rows = []
     for i, target in enumerate(cfg.targets):
