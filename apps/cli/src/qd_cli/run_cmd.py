@@ -1,6 +1,7 @@
 """`qd run`: the whole job from a preset file, pretrain -> seeds -> evolve (or grow) ->
-reevaluate -> league -> render -> report, each stage being the ordinary `qd` command with the
-preset's options.
+reevaluate -> league -> render -> report, each stage the ordinary `qd` command's own function,
+called with the preset's options typed by that command's parameters (no command line is
+composed; the log prints the equivalent one, to run a stage alone).
 
 A preset is a TOML file with one table per stage ([pretrain], [seeds], [evolve] or [grow],
 [reevaluate], [league], [render]) whose keys are that command's long options
@@ -69,28 +70,63 @@ def load_preset(path: Path) -> dict[str, Any]:
     return data
 
 
-def stage_args(group, stage: str, options: dict[str, Any], preset: Path) -> list[str]:
-    """The command line of one stage, checked against that command's options."""
+def stage_options(group, stage: str, table: dict[str, Any], preset: Path) -> dict[str, Any]:
+    """One stage's preset table, checked against that command's options: option name ->
+    value, as the table gives it (`stage_context` types it)."""
     command = group.commands[stage]
     known = {p.name: p for p in command.params if p.param_type_name == "option"}
-    args: list[str] = []
-    for key, value in options.items():
+    options: dict[str, Any] = {}
+    for key, value in table.items():
         name = key.replace("-", "_")
         if name in _MANAGED or name not in known:
             valid = ", ".join(sorted(n for n in known if n not in _MANAGED))
             raise CliError(f"preset {preset}: [{stage}] {key} is not an option the pipeline "
                            f"passes to `qd {stage}`; valid keys: {valid}")
-        flag = "--" + name.replace("_", "-")
-        if known[name].is_flag:
-            if not isinstance(value, bool):
-                raise CliError(f"preset {preset}: [{stage}] {key} must be true or false")
-            args += [flag] if value else []
-        elif isinstance(value, list):
-            for item in value:
-                args += [flag, str(item)]
+        if known[name].is_flag and not isinstance(value, bool):
+            raise CliError(f"preset {preset}: [{stage}] {key} must be true or false")
+        options[name] = value
+    return options
+
+
+def stage_context(parent, command, stage: str, given: dict[str, Any], preset: Path):
+    """The context `qd <stage>` runs in, its parameters `given` (typed by the command's own
+    parameter types and checks) and the command's defaults: what parsing a command line
+    gives, with no command line. A value of the wrong type is a CliError naming the table."""
+    ctx = type(parent)(command, info_name=stage, parent=parent)
+    # The source enum of the click that Typer ships (commands ask whether an option was given).
+    source = type(parent.get_parameter_source("preset"))
+    for param in command.params:
+        if not param.expose_value:
+            continue
+        given_here = param.name in given
+        raw = given[param.name] if given_here else param.get_default(ctx)
+        try:
+            ctx.params[param.name] = param.process_value(ctx, raw)
+        except typer.TyperException as e:  # click's BadParameter and usage errors
+            raise CliError(f"preset {preset}: [{stage}] {e.format_message()}") from None
+        ctx.set_parameter_source(param.name, source.COMMANDLINE if given_here else source.DEFAULT)
+    return ctx
+
+
+def command_line(command, stage: str, given: dict[str, Any]) -> str:
+    """`qd <stage> ...` as a user would type it to run the stage alone (for the log)."""
+    import shlex
+
+    words = ["qd", stage]
+    for param in command.params:
+        if param.name not in given:
+            continue
+        value = given[param.name]
+        if param.param_type_name == "argument":
+            words.append(str(value))
+            continue
+        flag = "--" + param.name.replace("_", "-")
+        if param.is_flag:
+            words += [flag] if value else []
         else:
-            args += [flag, str(value)]
-    return args
+            for item in value if isinstance(value, (list, tuple)) else [value]:
+                words += [flag, str(item)]
+    return " ".join(shlex.quote(w) for w in words)
 
 
 def _check_tags(tags: dict[str, Any], preset: Path) -> None:
@@ -102,41 +138,42 @@ def _check_tags(tags: dict[str, Any], preset: Path) -> None:
         raise CliError(f"preset {preset}: [tags] {e}") from None
 
 
-def _resumed(stage: str, args: list[str], out: Path) -> tuple[Optional[list[str]], str]:
-    """How stage `stage` (planned as `args`) continues in the run directory `out`: its new
-    command line (None: keep what is there) and what that means, for the log."""
+def _resumed(stage: str, given: dict[str, Any], out: Path) -> tuple[Optional[dict], str]:
+    """How stage `stage` (planned with the options `given`) continues in the run directory
+    `out`: its new options (None: keep what is there) and what that means, for the log."""
     from qd_core.repertoire import RUN_STATE_FILE
     from qmix_rl.pretrain import POLICY_FILE, TRAIN_STATE_FILE
 
+    again = {**given, "overwrite": True}
     if stage == "pretrain":
         d = out / "pretrain"
         if (d / TRAIN_STATE_FILE).is_file():
-            return ["--resume", str(d)], "resumes from its last saved test"
+            return {"resume": d}, "resumes from its last saved test"
         # learning_curve.png is drawn once, when the run completes.
         if (d / POLICY_FILE).is_file() and (d / "learning_curve.png").is_file():
             return None, "complete, kept"
-        return [*args, "--overwrite"], "starts over (it stopped before its first test)"
+        return again, "starts over (it stopped before its first test)"
     if stage == "seeds":
         from qd_core.shaping import SEEDS_FILE
 
         if (out / "seeds" / SEEDS_FILE).is_file():
             return None, "complete, kept"
-        return [*args, "--overwrite"], "starts over (seeds are written when all are trained)"
+        return again, "starts over (seeds are written when all are trained)"
     if stage == "evolve":
         d = out / "evolve"
         if (d / RUN_STATE_FILE).is_file():
-            return ["--resume", str(d)], "resumes from its last checkpoint"
-        return [*args, "--overwrite"], "starts over (it stopped before its first checkpoint)"
+            return {"resume": d}, "resumes from its last checkpoint"
+        return again, "starts over (it stopped before its first checkpoint)"
     if stage == "grow":
         from qd_core.growth import GROW_STATE_FILE
 
         d = out / "evolve"
         if (d / GROW_STATE_FILE).is_file():
-            return ["--resume", str(d)], "resumes after its last finished stage"
-        return [*args, "--overwrite"], "starts over (it stopped before it began)"
+            return {"resume": d}, "resumes after its last finished stage"
+        return again, "starts over (it stopped before it began)"
     if stage in ("reevaluate", "league", "render"):
-        return [*args, "--overwrite"], "redone"
-    return args, "redone"
+        return again, "redone"
+    return given, "redone"
 
 
 class RunOptions:
@@ -189,13 +226,10 @@ def run(
         out = Path(out) if out is not None else Path("runs") / preset_path.stem
     text = preset_path.read_text()
     plan = _plan(group, data, preset_path, out)
-    # Parse every stage's command line now, so a typo in the preset fails before an
-    # hour of pretraining rather than after it.
-    for stage, args in plan:
-        try:
-            group.commands[stage].make_context(stage, list(args))
-        except typer.TyperException as e:  # click's usage errors
-            raise CliError(f"preset {preset_path}: [{stage}] {e.format_message()}") from None
+    # Type every stage's options now, so a typo in the preset fails before an hour of
+    # pretraining rather than after it.
+    for stage, given in plan:
+        stage_context(ctx, group.commands[stage], stage, given, preset_path)
     if data.get("tags"):
         _check_tags(data["tags"], preset_path)
     from smax_runtime.fileio import atomic_write_text
@@ -206,7 +240,7 @@ def run(
     if data.get("tags"):
         atomic_write_text(out / "tags.toml", "[tags]\n" + "".join(
             f"{k} = {v!r}\n" for k, v in data["tags"].items()))
-    _run_stages(group, plan, out, resume is not None)
+    _run_stages(ctx, group, plan, out, resume is not None, preset_path)
 
 
 def _with_pretrained(refs, data: dict, table: str, pretrained: str, preset_path: Path) -> list:
@@ -219,68 +253,73 @@ def _with_pretrained(refs, data: dict, table: str, pretrained: str, preset_path:
     return [pretrained if s == PRETRAINED_SEED else s for s in refs]
 
 
-def _plan(group, data: dict, preset_path: Path, out: Path) -> list[tuple[str, list[str]]]:
-    """Every stage the preset asks for, in order, with its command line."""
-    plan: list[tuple[str, list[str]]] = []
+def _plan(group, data: dict, preset_path: Path, out: Path) -> list[tuple[str, dict]]:
+    """Every stage the preset asks for, in order, with its options."""
+    plan: list[tuple[str, dict]] = []
     pretrain_dir, seeds_dir, evolve_dir = out / "pretrain", out / "seeds", out / "evolve"
     pretrained = str(pretrain_dir / "policy.safetensors")
+
+    def options(stage: str, table: dict) -> dict:
+        return stage_options(group, stage, table, preset_path)
+
     if "pretrain" in data:
-        plan.append(("pretrain", stage_args(group, "pretrain", data["pretrain"], preset_path)
-                     + ["--out", str(pretrain_dir)]))
+        plan.append(("pretrain", {**options("pretrain", data["pretrain"]), "out": pretrain_dir}))
     if "seeds" in data:
         seeds_options = dict(data["seeds"])
         if "init_policy" in seeds_options:
             seeds_options["init_policy"] = _with_pretrained(
                 seeds_options["init_policy"], data, "seeds", pretrained, preset_path)[0]
-        plan.append(("seeds", stage_args(group, "seeds", seeds_options, preset_path)
-                     + ["--out", str(seeds_dir)]))
+        plan.append(("seeds", {**options("seeds", seeds_options), "out": seeds_dir}))
     if "grow" in data:
         grow = dict(data["grow"])
         if grow.get("init_policy"):
             grow["init_policy"] = _with_pretrained(grow["init_policy"], data, "grow",
                                                    pretrained, preset_path)
         # The growth run directory reads like an evolve one: the later stages take it.
-        plan.append(("grow", stage_args(group, "grow", grow, preset_path)
-                     + ["--out", str(evolve_dir)]))
+        plan.append(("grow", {**options("grow", grow), "out": evolve_dir}))
     evolve = dict(data.get("evolve", {}))
     seeds = _with_pretrained(evolve.get("seed_policy", []), data, "evolve", pretrained,
                              preset_path)
     if SHAPED_SEEDS in seeds and "seeds" not in data:
         raise CliError(f"preset {preset_path}: [evolve] seeds from {SHAPED_SEEDS!r} but the "
                        f"preset has no [seeds] table")
-    evolve["seed_policy"] = [str(seeds_dir) if s == SHAPED_SEEDS else s for s in seeds]
+    if seeds:
+        evolve["seed_policy"] = [str(seeds_dir) if s == SHAPED_SEEDS else s for s in seeds]
     if "evolve" in data:
-        plan.append(("evolve", stage_args(group, "evolve", evolve, preset_path)
-                     + ["--out", str(evolve_dir)]))
-    tags_args = ["--tags-config", str(out / "tags.toml")] if data.get("tags") else []
-    plan.append(("reevaluate", [str(evolve_dir)] + stage_args(
-        group, "reevaluate", data.get("reevaluate", {}), preset_path) + tags_args))
+        plan.append(("evolve", {**options("evolve", evolve), "out": evolve_dir}))
+    tags = {"tags_config": out / "tags.toml"} if data.get("tags") else {}
+    plan.append(("reevaluate", {"run_dir": evolve_dir,
+                                **options("reevaluate", data.get("reevaluate", {})), **tags}))
     if "league" in data:
-        plan.append(("league", [str(evolve_dir)] + stage_args(
-            group, "league", data["league"], preset_path)))
-    plan.append(("render", [str(evolve_dir)] + stage_args(
-        group, "render", data.get("render", {}), preset_path)))
-    plan.append(("report", [str(evolve_dir), "--out", str(out / "report.html")]))
+        plan.append(("league", {"run_dir": evolve_dir, **options("league", data["league"])}))
+    plan.append(("render", {"run_dir": evolve_dir, **options("render", data.get("render", {}))}))
+    plan.append(("report", {"run_dir": evolve_dir, "out": out / "report.html"}))
     return plan
 
 
-def _run_stages(group, plan: list[tuple[str, list[str]]], out: Path, resume: bool) -> None:
-    """Each stage in turn, as its own command; a resumed pipeline keeps or resumes what
-    its stages finished."""
+def _run_stages(ctx, group, plan: list[tuple[str, dict]], out: Path, resume: bool,
+                preset: Path) -> None:
+    """Each stage in turn: its command's own function, called with the stage's typed
+    options; a resumed pipeline keeps or resumes what its stages finished."""
     timings = []
     started = time.perf_counter()
-    for i, (stage, args) in enumerate(plan, 1):
+    for i, (stage, given) in enumerate(plan, 1):
         console.rule(f"[bold]stage {i}/{len(plan)}: qd {stage}")
+        command = group.commands[stage]
         if resume:
-            resumed_args, what = _resumed(stage, args, out)
+            resumed, what = _resumed(stage, given, out)
             console.print(f"resuming the pipeline: this stage {what}")
-            if resumed_args is None:
+            if resumed is None:
                 continue
-            args = resumed_args
-        console.print("qd " + " ".join([stage, *args]), style="dim")
+            given = resumed
+        console.print(command_line(command, stage, given), style="dim")
         t0 = time.perf_counter()
+        code = 0
         try:
-            code = group.main([stage, *args], prog_name="qd", standalone_mode=False)
+            with stage_context(ctx, command, stage, given, preset) as stage_ctx:
+                command.invoke(stage_ctx)
+        except typer.Exit as e:  # a command's clean error (2) or Ctrl-C (130)
+            code = e.exit_code
         except typer.TyperException as e:  # click's usage errors
             console.print(f"[bold red]error:[/] {e.format_message()}")
             code = 2
@@ -288,7 +327,7 @@ def _run_stages(group, plan: list[tuple[str, list[str]]], out: Path, resume: boo
             console.print(f"[yellow]interrupted[/] in stage {stage}; continue the pipeline with "
                           f"`qd run --resume {out}`")
             raise typer.Exit(code=code)
-        if code not in (None, 0):
+        if code != 0:
             console.print(f"[bold red]stage {stage} failed[/] (exit code {code}); the files of the "
                           f"earlier stages are in {out}")
             raise typer.Exit(code=code)

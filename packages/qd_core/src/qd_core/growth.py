@@ -369,7 +369,7 @@ class _Growth:
             shutil.rmtree(seeds_dir)  # an unfinished stage: trained again from its start
         seeds_dir.mkdir()
         by_label = dict(zip(team_labels, teams))
-        self.report(r, "shape", f"training {len(rows)} seeds at once, "
+        self.report(r, "shape", f"training {len(rows)} seeds, "
                                 f"{cfg.seeds.train.total_steps:,} env steps each")
         seeds_cfg = replace(
             cfg.seeds, init_policy=cfg.init_policies[0],
