@@ -7,6 +7,7 @@ import re
 import shutil
 
 import imageio.v3 as iio
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -59,6 +60,46 @@ def test_reevaluate_all_covers_every_filled_cell_and_summarises(run_dir):
             f"{stored} by stored cell) of 3 re-evaluated") in " ".join(result.output.split())
     both = invoke("reevaluate", run_dir, *REEVAL, "--all-cells", "--top", "2", "--overwrite")
     assert both.exit_code == 2 and "drop --top / --cells" in both.output
+
+
+def test_export_strong_writes_one_team_per_played_cell_that_seeds_read(run_dir, tmp_path):
+    """Every strong team, one per cell where the re-evaluated teams play, as a directory
+    that --seed-policy reads; each file is its cell's elite, and teams.csv says which."""
+    from qd_core.repertoire import load_repertoire
+    from qd_core.run import load_seed_policies
+
+    out = tmp_path / "strong"
+    missing = invoke("export-elite", run_dir, "--strong", "--out", out)
+    assert missing.exit_code == 2 and "qd reevaluate" in missing.output and not out.exists()
+    assert invoke("reevaluate", run_dir, *REEVAL, "--all-cells").exit_code == 0
+    table = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False)
+    result = invoke("export-elite", run_dir, "--strong", "--min-win-rate", "0", "--out", out)
+    assert result.exit_code == 0, result.output
+    teams = pd.read_csv(out / "teams.csv", keep_default_na=False)
+    assert teams["played_cell"].tolist() == sorted(set(table["played_cell"]))
+    for r in teams.to_dict("records"):  # the strongest team of its played cell
+        rows = table[table["played_cell"] == r["played_cell"]]
+        assert r["win_rate"] == rows["win_rate"].max()
+    rep = load_repertoire(run_dir)
+    teams_loaded, _ = load_seed_policies([str(out)], "2s3z")
+    assert len(teams_loaded) == len(teams)
+    for params, cell in zip(teams_loaded, teams["cell"]):
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(rep.elite(int(cell)))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not list(tmp_path.glob(".strong*"))  # nothing left beside it
+    again = invoke("export-elite", run_dir, "--strong", "--out", out)
+    assert again.exit_code == 2 and "--overwrite" in again.output
+    mixed = invoke("export-elite", run_dir, "--strong", "--cell", "32", "--out", tmp_path / "m")
+    assert mixed.exit_code == 2 and "drop --cell" in mixed.output
+    none = invoke("export-elite", run_dir, "--strong", "--min-win-rate", "1.0",
+                  "--out", tmp_path / "n")
+    assert none.exit_code == 2 and "lower --min-win-rate" in none.output
+    table.loc[0, "stored_fitness"] += 0.5  # the table of another repertoire
+    table.to_csv(run_dir / "reevaluation.csv", index=False)
+    stale = invoke("export-elite", run_dir, "--strong", "--min-win-rate", "0", "--overwrite",
+                   "--out", out)
+    assert stale.exit_code == 2 and "older than the repertoire" in stale.output
+    assert teams_loaded and (out / "teams.csv").is_file()  # the earlier export is untouched
 
 
 @pytest.mark.parametrize("args, message", [

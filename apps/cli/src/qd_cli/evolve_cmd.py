@@ -17,7 +17,7 @@ from qd_cli.common import (
     on_command_line, open_devices, parse_count, prepare_out_dir, process_id_option,
     progress_bar, user_errors,
 )
-from qd_core.config import EmitterConfig, EvolveConfig
+from qd_core.config import STRONG_WIN_RATE, EmitterConfig, EvolveConfig
 from qmix_rl.config import NetworkConfig
 
 # Defaults live in the config dataclasses; the options only show them.
@@ -308,16 +308,26 @@ def export_elite(
                             "game engines (docs/engines.md)."),
     team: int = typer.Option(0, help="With --format onnx: the SMAX side the graph plays, 0 "
                                      "(as trained) or 1 (the side adapter inside the graph)."),
+    strong: bool = typer.Option(
+        False, help="Write every strong team instead (one per cell where the re-evaluated "
+                    "teams play, from reevaluation.csv) into the directory --out, which "
+                    "--seed-policy and --init-policy read."),
+    min_win_rate: float = typer.Option(
+        STRONG_WIN_RATE, help="With --strong: the re-evaluated win rate a team needs."),
     overwrite: bool = typer.Option(False, help="Replace an existing --out."),
 ) -> None:
     """Write one elite as a policy checkpoint that qmix_rl.load_policy and --seed-policy read,
-    or as an ONNX graph that a game engine runs.
+    or as an ONNX graph that a game engine runs; or, with --strong, every strong team.
 
     Example: qd export-elite runs/evo --cell 32 --out elite32.safetensors
     Example: qd export-elite runs/evo --cell 32 --format onnx --team 1 --out team.onnx
+    Example: qd export-elite runs/evo --strong --out runs/evo_strong
     """
     from qd_core.repertoire import RepertoireError, export_elite as write_elite, load_repertoire
 
+    if strong:
+        return _export_strong(run_dir, out, min_win_rate, overwrite,
+                              cell is not None or format != "safetensors" or team != 0)
     if format not in ("safetensors", "onnx"):
         raise CliError(f"--format must be safetensors or onnx, got {format!r}")
     if team not in (0, 1):
@@ -344,6 +354,26 @@ def export_elite(
         raise CliError(f"cannot write {out}: {e.strerror}") from None
     console.print(f"cell {cell} (fitness {repertoire.fitness[cell]:.3f}, descriptor "
                   f"{[round(float(x), 3) for x in repertoire.descriptor[cell]]}) written to {path}")
+
+
+def _export_strong(run_dir: Path, out: Path, min_win_rate: float, overwrite: bool,
+                   single_options: bool) -> None:
+    from playstyle_eval.strong import TEAMS_FILE, export_strong_teams
+    from qd_core.repertoire import RepertoireError
+
+    if single_options:
+        raise CliError("--strong writes every strong team as a policy checkpoint; drop --cell, "
+                       "--format and --team (an ONNX graph is written one cell at a time)")
+    if not 0.0 <= min_win_rate <= 1.0:
+        raise CliError(f"--min-win-rate is a win rate in [0, 1], got {min_win_rate}")
+    if out.exists() and not overwrite:
+        raise CliError(f"{out} already exists; pass --overwrite to replace it")
+    with user_errors(RepertoireError):
+        teams = export_strong_teams(run_dir, out, min_win_rate)
+    console.print(f"{len(teams)} strong teams (win rate >= {100 * min_win_rate:g}%, one per "
+                  f"cell where they play: cells {', '.join(map(str, teams['played_cell']))}) "
+                  f"written to {out} (listed in {TEAMS_FILE}); start from them with "
+                  f"`--seed-policy {out}`")
 
 
 def _export_onnx(repertoire, cell: int, team: int, out: Path) -> Path:

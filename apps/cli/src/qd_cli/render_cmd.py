@@ -32,7 +32,7 @@ def _tags_by_cell(run_dir: Path) -> dict[int, str]:
 def _strong_cells(run_dir: Path) -> list[int]:
     """The stored cells of the teams that play in a strong cell, strongest first."""
     from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
-    from playstyle_eval.summary import STRONG_WIN_RATE, played_repertoire
+    from playstyle_eval.strong import strong_teams
     from qd_core.repertoire import RepertoireError
 
     path = Path(run_dir) / REEVALUATION_FILE
@@ -40,11 +40,10 @@ def _strong_cells(run_dir: Path) -> list[int]:
         raise CliError(f"--strong needs the re-evaluation: run `qd reevaluate {run_dir} "
                        f"--all-cells` first")
     try:
-        played = played_repertoire(read_reevaluation(path))
+        kept = strong_teams(read_reevaluation(path)).sort_values(
+            ["win_rate", "cell"], ascending=[False, True])
     except (RepertoireError, ValueError) as e:
         raise CliError(f"cannot read {path}: {e}") from None
-    kept = played[played["win_rate"] >= STRONG_WIN_RATE].sort_values(
-        ["win_rate", "cell"], ascending=[False, True])
     return [int(c) for c in kept["cell"]]
 
 

@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
+from qd_core.config import STRONG_WIN_RATE
 from qd_core.grid import GRID_SHAPE
 
-STRONG_WIN_RATE = 0.8  # a re-evaluated win rate at least this makes a cell strong
 NO_TAGS = "(no tag)"
 WIN_RATE_HEATMAP_FILE = "winrate_heatmap.png"
 

@@ -14,6 +14,10 @@ from qmix_rl.config import NetworkConfig, PretrainConfig, QmixLossConfig, check_
 DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
 
+# A team that wins at least this share of its fresh battles is strong: the bar of every
+# count of strong cells (re-evaluation, growth's placement, --strong selections).
+STRONG_WIN_RATE = 0.8
+
 def seed_pretrain_defaults() -> PretrainConfig:
     """Training settings of a seed: the CPU-sized recipe of the bundled policy, a small
     replay (one per seed) and little exploration, since every seed starts strong. 1.5e6
@@ -265,7 +269,7 @@ class GrowthConfig:
     # through cells on its way to its target, and the strong teams it passed count too.
     path_snapshots: int = 4
     placement_envs: int = 128
-    strong_win_rate: float = 0.8
+    strong_win_rate: float = STRONG_WIN_RATE
     seed: int = 0
     seeds: SeedsConfig = field(default_factory=growth_seed_defaults)
     evolve: EvolveConfig = field(default_factory=growth_evolve_defaults)
