@@ -147,6 +147,8 @@ def _assert_same_files(expected_dir, got_dir):
 
 
 def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
+    import json
+
     out, summary = grown
     assert summary["rounds"] == 2 and summary["stopped"] == "rounds"
     for name in ("repertoire.safetensors", "config.json", LINEAGE_FILE, "heatmap.png"):
@@ -168,13 +170,23 @@ def test_a_growth_run_reads_like_an_evolve_run_and_records_lineage(grown):
     assert ck.extra["init_policy"] == targets["start"][0]  # trained from its start team
     assert seeds["target_movement_share"].tolist() == pytest.approx(
         targets["target_movement_share"].tolist())
-    # Round 1 places every elite of round 0's repertoire.
+    # Round 1 places every elite of round 0's repertoire, then every team round 0's
+    # MAP-Elites started from (a team displaced from its stored cell is not lost).
     placed = pd.read_csv(round_dir(out, 1) / "placement.csv")
     rep0 = load_repertoire(round_dir(out, 0) / "evolve")
-    assert sorted(placed["stored_cell"]) == sorted(int(c) for c in rep0.cells())
+    started0 = json.loads((round_dir(out, 0) / "evolve" / "config.json").read_text())
+    elites = placed[placed["stored_cell"] >= 0]
+    assert sorted(elites["stored_cell"]) == sorted(int(c) for c in rep0.cells())
+    assert placed[placed["stored_cell"] < 0]["label"].tolist() == started0["seed_policies"]
+    # The run's repertoire: round 1's elites and start teams placed once more, each in the
+    # cell where it played there, with that placement's fitness.
+    final = pd.read_csv(out / "placement.csv")
+    best = final.sort_values(["win_rate", "fitness", "team"], ascending=[False, False, True])
+    best = best.drop_duplicates("played_cell")
+    assert sorted(int(c) for c in rep.cells()) == sorted(best["played_cell"])
+    for r in best.to_dict("records"):
+        assert rep.fitness[r["played_cell"]] == pytest.approx(r["fitness"], abs=1e-6)
     # Its MAP-Elites starts from one team per cell where the teams and seeds play.
-    import json
-
     both = pd.concat([placed, pd.read_csv(round_dir(out, 1) / SEED_PLACEMENT_FILE)])
     started = json.loads((round_dir(out, 1) / "evolve" / "config.json").read_text())
     assert len(set(both["played_cell"])) == len(started["seed_policies"])

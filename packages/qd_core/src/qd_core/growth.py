@@ -25,9 +25,13 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
    land there. Every starting team is scored afresh with the unshaped fitness and
    descriptors (`evolve/`).
 
-The last round's repertoire, metrics and figures are copied to the run directory, so
-`qd reevaluate`, `qd league`, `qd render` and `qd report` read a growth run as an evolve
-run; `lineage.csv` names for every elite the seed or starting team it is nearest to in
+The next round starts from this round's repertoire and from the teams its MAP-Elites
+started from (`population.safetensors`): a search keeps a cell's team by its stored scores,
+and a luckier, weaker offspring can take the stored cell of the strongest team of a played
+cell, which would otherwise be lost. The run's repertoire is the last round's elites and
+start teams placed once more (`placement.csv`), each in the cell where it plays, the
+stronger of two kept; with the last round's metrics and curves it makes the run directory
+read as an evolve run for `qd reevaluate`, `qd league`, `qd render` and `qd report`; `lineage.csv` names for every elite the seed or starting team it is nearest to in
 parameter space (Iso+LineDD offspring differ from their parent by about 0.005 per weight,
 seeds by whole training runs), and what that seed was trained from and toward.
 
@@ -45,7 +49,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -60,13 +64,18 @@ from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
 from qmix_rl.config import NetworkConfig
 from smax_runtime.env import TeamEnv
-from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from qmix_rl.checkpoint import params_to_tensors, tensors_to_params
+from smax_runtime.fileio import (
+    FileFormatError, atomic_write_bytes, atomic_write_csv, atomic_write_text, load_safetensors,
+    save_safetensors,
+)
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import greedy_rollout
 
 GROW_STATE_FILE = "grow_state.json"
 LINEAGE_FILE = "lineage.csv"
 PLACEMENT_FILE = "placement.csv"
+POPULATION_FILE = "population.safetensors"
 SEED_PLACEMENT_FILE = "seed_placement.csv"
 TARGETS_FILE = "targets.csv"
 # Placement keys are folded away from every other stream, so its battles are fresh.
@@ -210,13 +219,39 @@ def _write_state(out: Path, state: dict) -> None:
 
 def _round_teams(out: Path, r: int, initial: list[TeamParams], initial_labels: list[str]):
     """The teams a round starts from: the starting teams in round 0, else the previous
-    round's repertoire (labels "cell N of round r-1")."""
+    round's repertoire (labels "round r-1 cell N") and the teams its MAP-Elites started
+    from (their own labels). MAP-Elites keeps a cell's team by its stored scores, so a
+    luckier, weaker offspring can take the stored cell of the strongest team of a played
+    cell; carried over, that team is placed again and keeps its played cell."""
     if r == 0:
         return initial, list(initial_labels), [-1] * len(initial)
     rep = load_repertoire(round_dir(out, r - 1) / "evolve")
     cells = sorted(int(c) for c in rep.cells())
-    teams = [rep.elite(c) for c in cells]
-    return teams, [f"round {r - 1} cell {c}" for c in cells], cells
+    carried, carried_labels = _read_population(round_dir(out, r - 1))
+    return ([rep.elite(c) for c in cells] + carried,
+            [f"round {r - 1} cell {c}" for c in cells] + carried_labels,
+            cells + [-1] * len(carried))
+
+
+def _write_population(rdir: Path, teams: list[TeamParams], labels: list[str]) -> None:
+    """The teams a round's MAP-Elites starts from (`population.safetensors`), in order."""
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, np.float32) for x in xs]),
+                           *teams)
+    tensors = {f"team/{k}": v for k, v in params_to_tensors(stacked).items()}
+    save_safetensors(rdir / POPULATION_FILE, tensors, {"labels": json.dumps(labels)})
+
+
+def _read_population(rdir: Path) -> tuple[list[TeamParams], list[str]]:
+    path = rdir / POPULATION_FILE
+    try:
+        tensors, meta = load_safetensors(path, "growth population file")
+        labels = json.loads(meta["labels"])
+    except (FileFormatError, KeyError, ValueError) as e:
+        raise RepertoireError(f"{str(path)!r} is missing or damaged ({e}); start the growth "
+                              f"run again with --overwrite") from None
+    stacked = tensors_to_params({k[len("team/"):]: v for k, v in tensors.items()
+                                 if k.startswith("team/")})
+    return [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(labels))], labels
 
 
 PLACEMENT_COLUMNS = ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness",
@@ -398,6 +433,7 @@ class _Growth:
                              [asdict(p) for p in placed_seeds])
         population, population_labels = _round_population(
             rdir, list(teams) + seed_teams, team_labels + seed_labels)
+        _write_population(rdir, population, population_labels)
         evolve_dir = rdir / "evolve"
         continuing = _evolve_stage_can_continue(evolve_dir)
         if not continuing and evolve_dir.exists():
@@ -483,17 +519,55 @@ def run_growth(cfg: GrowthConfig, out: Path, resume: bool = False,
 
 def _finish(out: Path, cfg: GrowthConfig, last: int, network: NetworkConfig,
             labels: list[str], initial: list[TeamParams]) -> None:
-    """The last round's repertoire and figures as the run's own, its config, and the
-    lineage of every elite."""
+    """The run's repertoire (`_write_played_repertoire`), the last round's search figures,
+    its config, and the lineage of every elite."""
     evolve_dir = round_dir(out, last) / "evolve"
-    for name in (REPERTOIRE_FILE, "metrics.csv", "heatmap.png", "curves.png"):
+    for name in ("metrics.csv", "curves.png"):
         if (evolve_dir / name).is_file():
             atomic_write_bytes(out / name, (evolve_dir / name).read_bytes())
+    _write_played_repertoire(out, cfg, last, labels, initial)
     run_config = json.loads((evolve_dir / CONFIG_FILE).read_text())
     run_config["seed_policies"] = list(cfg.init_policies)
     run_config["grow"] = {"rounds": last + 1, **cfg.to_dict()}
     atomic_write_text(out / CONFIG_FILE, json.dumps(run_config, indent=2) + "\n")
     write_lineage(out, last, network, labels, initial, cfg.evolve.scenario)
+
+
+def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: list[str],
+                             initial: list[TeamParams]) -> None:
+    """The run's repertoire: the last round's elites and the teams its MAP-Elites started
+    from, placed once more on fresh battles (`placement.csv`), each in the cell where it
+    plays with the fitness and descriptors of those battles, the stronger of two kept, so
+    that no team the last round's search displaced from its stored cell is lost."""
+    from qd_core.plots import plot_heatmap
+    from qd_core.repertoire import save_repertoire
+
+    teams, team_labels, stored = _round_teams(out, last + 1, initial, labels)
+    placed = place_teams(teams, team_labels, stored, cfg.evolve.scenario, cfg.evolve.network,
+                         cfg.placement_envs, placement_key(cfg.seed, last + 1))
+    atomic_write_csv(out / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
+    rep = load_repertoire(round_dir(out, last) / "evolve")
+    fitness = np.full(rep.fitness.shape, -np.inf, np.float32)
+    descriptors = np.zeros(rep.descriptor.shape, np.float32)
+    genotypes = jax.tree.map(np.zeros_like, rep.genotypes)
+    for cell, team in played_view(placed).items():
+        fitness[cell] = team.fitness
+        descriptors[cell] = (team.movement_share, team.ally_spread)
+        for leaf, value in zip(jax.tree.leaves(genotypes), jax.tree.leaves(teams[team.team])):
+            leaf[cell] = np.asarray(value)
+    save_repertoire(out / REPERTOIRE_FILE, _Cells(genotypes, fitness, descriptors, rep.centroid),
+                    rep.spec, rep.network, rep.config)
+    plot_heatmap(out / "heatmap.png", fitness,
+                 f"growth, {last + 1} rounds: each team in the cell where it plays")
+
+
+class _Cells(NamedTuple):
+    """The fields `save_repertoire` reads, as QDax's repertoire names them."""
+
+    genotypes: TeamParams
+    fitnesses: np.ndarray
+    descriptors: np.ndarray
+    centroids: np.ndarray
 
 
 def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str],
