@@ -35,7 +35,7 @@ def strong_teams(table: pd.DataFrame, min_win_rate: float = STRONG_WIN_RATE) -> 
     """The rows of a re-evaluation table that count as strong cells: one per played cell
     (the highest win rate), at `min_win_rate` or more, in played-cell order."""
     played = played_repertoire(table)
-    return played[played["win_rate"] >= min_win_rate].sort_values("played_cell")
+    return played[played["win_rate"] >= min_win_rate].sort_index()
 
 
 def export_strong_teams(run_dir: Path, out: Path,
