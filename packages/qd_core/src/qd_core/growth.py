@@ -31,7 +31,8 @@ and a luckier, weaker offspring can take the stored cell of the strongest team o
 cell, which would otherwise be lost. The run's repertoire is the last round's elites and
 start teams placed once more (`placement.csv`), each in the cell where it plays, the
 stronger of two kept; with the last round's metrics and curves it makes the run directory
-read as an evolve run for `qd reevaluate`, `qd league`, `qd render` and `qd report`; `lineage.csv` names for every elite the seed or starting team it is nearest to in
+read as an evolve run for `qd reevaluate`, `qd league`, `qd render` and `qd report`.
+`lineage.csv` names for every elite the seed, snapshot or starting team it is nearest to in
 parameter space (Iso+LineDD offspring differ from their parent by about 0.005 per weight,
 seeds by whole training runs), and what that seed was trained from and toward.
 
