@@ -22,8 +22,9 @@ the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
 
 `--grow` measures `qd grow` from the seed policies instead (its defaults, or
 `--seeds-per-round`, `--seed-steps`, `--iterations`), with `--budget-s` as its budget, and
-prints the same counts for the repertoire of every round it finished, at the run time that
-round ended (re-evaluated after the run, not charged):
+prints the same counts for the repertoire the run would have left had it stopped after each
+round it finished (`qd_core.growth.round_repertoire`), at the run time that round ended
+(re-evaluated after the run, not charged):
 
     uv run python bench/repertoire_quality.py --grow --budget-s 5400
 """
@@ -155,8 +156,7 @@ def main() -> None:
 def measure_growth(args) -> None:
     import json
 
-    from qd_core.growth import GROW_STATE_FILE, round_dir, run_growth
-    from qd_core.repertoire import load_repertoire
+    from qd_core.growth import GROW_STATE_FILE, round_repertoire, run_growth
 
     cfg = GrowthConfig(init_policies=tuple(args.seed_policy or ["builtin:2s3z"]), rounds=10**6,
                        budget_minutes=args.budget_s / 60, seed=args.seed).with_options(
@@ -173,7 +173,8 @@ def measure_growth(args) -> None:
     thresholds, reeval = TagThresholds(), ReevaluationConfig(num_envs=args.reeval_envs)
     print("elapsed_s,round,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
     for r in range(summary["rounds"]):
-        rep = load_repertoire(round_dir(out, r) / "evolve")
+        # What the run would have left had it stopped after round r.
+        rep = round_repertoire(out, r)
         cells = [int(c) for c in rep.cells()]
         s = summarize_repertoire(reevaluate(rep, cells, reeval, thresholds),
                                  thresholds.min_episode_share)

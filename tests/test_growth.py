@@ -240,6 +240,26 @@ def test_snapshots_along_a_seeds_training_are_placed_and_leave_the_seeds_unchang
         assert flat(a).tobytes() == flat(b).tobytes()
 
 
+def test_a_rounds_repertoire_is_what_a_run_stopped_there_would_leave(grown):
+    """After the last round it is the run's own; after round 0 it holds round 0's teams
+    in the cells where they played on round 1's placement battles."""
+    from qd_core.growth import round_repertoire
+    from qd_core.repertoire import load_repertoire
+
+    out, _ = grown
+    last, run = round_repertoire(out, 1), load_repertoire(out)
+    np.testing.assert_array_equal(last.fitness, run.fitness)
+    for a, b in zip(jax.tree.leaves(last.genotypes), jax.tree.leaves(run.genotypes)):
+        np.testing.assert_array_equal(a, b)
+    first = round_repertoire(out, 0)
+    placed = pd.read_csv(round_dir(out, 1) / PLACEMENT_FILE)
+    best = placed.sort_values(["win_rate", "fitness", "team"], ascending=[False, False, True])
+    best = best.drop_duplicates("played_cell")
+    assert sorted(int(c) for c in first.cells()) == sorted(best["played_cell"])
+    for r in best.to_dict("records"):
+        assert first.fitness[r["played_cell"]] == pytest.approx(r["fitness"], abs=1e-6)
+
+
 def test_placement_scores_a_shaped_seed_unshaped(grown, team_env):
     """The fitness placement gives a round-0 seed is eq 3.2 on the plain env, as an
     independent rollout of the plain TeamEnv computes it on the same key."""

@@ -59,7 +59,8 @@ import numpy as np
 from qd_core.config import GrowthConfig
 from qd_core.grid import GRID_SHAPE, cell_index, grid_centroids
 from qd_core.repertoire import (
-    REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_repertoire, read_run_state_info,
+    REPERTOIRE_FILE, RUN_STATE_FILE, Repertoire, RepertoireError, load_repertoire,
+    read_run_state_info,
 )
 from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
 from qd_core.scoring import descriptors_from_stats, fitness_from_stats
@@ -275,16 +276,23 @@ def _round_population(rdir: Path, teams: list[TeamParams], labels: list[str]):
     """The teams a round's MAP-Elites starts from: of the round's teams and seeds (in that
     order in `teams`), one per cell where they play on the placement's battles, the
     stronger kept (`played_view`)."""
-    rows = _read_csv(rdir / PLACEMENT_FILE) + _read_csv(rdir / SEED_PLACEMENT_FILE)
+    placed = _read_placements([rdir / PLACEMENT_FILE, rdir / SEED_PLACEMENT_FILE], labels)
+    keep = sorted(t.team for t in played_view(placed).values())
+    return [teams[i] for i in keep], [labels[i] for i in keep]
+
+
+def _read_placements(paths: Sequence[Path], labels: Sequence[str]) -> list[PlacedTeam]:
+    """The placements in the CSV files `paths`, in order, checked to be those of the teams
+    named `labels`."""
+    rows = [row for path in paths for row in _read_csv(path)]
     placed = [PlacedTeam(i, row["label"], int(row["stored_cell"]), int(row["played_cell"]),
                          float(row["win_rate"]), float(row["fitness"]),
                          float(row["movement_share"]), float(row["ally_spread"]))
               for i, row in enumerate(rows)]
     if [p.label for p in placed] != list(labels):
-        raise RepertoireError(f"{rdir} holds placements of other teams than its round's; "
-                              f"start the growth run again with --overwrite")
-    keep = sorted(t.team for t in played_view(placed).values())
-    return [teams[i] for i in keep], [labels[i] for i in keep]
+        raise RepertoireError(f"{paths[0].parent} holds placements of other teams than its "
+                              f"round's; start the growth run again with --overwrite")
+    return placed
 
 
 def round_seeds(seeds_dir: Path, r: int, scenario: str, network: NetworkConfig):
@@ -537,9 +545,10 @@ def _finish(out: Path, cfg: GrowthConfig, last: int, network: NetworkConfig,
 def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: list[str],
                              initial: list[TeamParams]) -> None:
     """The run's repertoire: the last round's elites and the teams its MAP-Elites started
-    from, placed once more on fresh battles (`placement.csv`), each in the cell where it
-    plays with the fitness and descriptors of those battles, the stronger of two kept, so
-    that no team the last round's search displaced from its stored cell is lost."""
+    from, placed once more on fresh battles (`placement.csv`; the battles a next round
+    would place them on), each in the cell where it plays with the fitness and descriptors
+    of those battles, the stronger of two kept, so that no team the last round's search
+    displaced from its stored cell is lost."""
     from qd_core.plots import plot_heatmap
     from qd_core.repertoire import save_repertoire
 
@@ -547,19 +556,43 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
     placed = place_teams(teams, team_labels, stored, cfg.evolve.scenario, cfg.evolve.network,
                          cfg.placement_envs, placement_key(cfg.seed, last + 1))
     atomic_write_csv(out / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
-    rep = load_repertoire(round_dir(out, last) / "evolve")
-    fitness = np.full(rep.fitness.shape, -np.inf, np.float32)
-    descriptors = np.zeros(rep.descriptor.shape, np.float32)
-    genotypes = jax.tree.map(np.zeros_like, rep.genotypes)
+    rep = placed_repertoire(teams, placed, load_repertoire(round_dir(out, last) / "evolve"))
+    save_repertoire(out / REPERTOIRE_FILE,
+                    _Cells(rep.genotypes, rep.fitness, rep.descriptor, rep.centroid),
+                    rep.spec, rep.network, rep.config)
+    plot_heatmap(out / "heatmap.png", rep.fitness,
+                 f"growth, {last + 1} rounds: each team in the cell where it plays")
+
+
+def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],
+                      template: Repertoire) -> Repertoire:
+    """A repertoire holding, in every cell where one of `placed` plays, the strongest of
+    them there (`played_view`) with the fitness and descriptors of its placement; the grid,
+    team spec, network and config are `template`'s."""
+    fitness = np.full(template.fitness.shape, -np.inf, np.float32)
+    descriptors = np.zeros(template.descriptor.shape, np.float32)
+    genotypes = jax.tree.map(np.zeros_like, template.genotypes)
     for cell, team in played_view(placed).items():
         fitness[cell] = team.fitness
         descriptors[cell] = (team.movement_share, team.ally_spread)
         for leaf, value in zip(jax.tree.leaves(genotypes), jax.tree.leaves(teams[team.team])):
             leaf[cell] = np.asarray(value)
-    save_repertoire(out / REPERTOIRE_FILE, _Cells(genotypes, fitness, descriptors, rep.centroid),
-                    rep.spec, rep.network, rep.config)
-    plot_heatmap(out / "heatmap.png", fitness,
-                 f"growth, {last + 1} rounds: each team in the cell where it plays")
+    return replace(template, genotypes=genotypes, fitness=fitness, descriptor=descriptors,
+                   path=None)
+
+
+def round_repertoire(out: Path, r: int) -> Repertoire:
+    """The repertoire a growth run in `out` would leave had it stopped after round `r`:
+    that round's elites and start teams, each where it plays on the next placement's
+    battles (the next round's `placement.csv`, or after the last round the run's own)."""
+    out = Path(out)
+    cfg = GrowthConfig.from_dict(_read_state(out)["config"])
+    initial, _, labels, _ = starting_teams(cfg.init_policies)
+    teams, team_labels, _ = _round_teams(out, r + 1, initial, labels)
+    following = round_dir(out, r + 1) / PLACEMENT_FILE
+    placed = _read_placements([following if following.is_file() else out / PLACEMENT_FILE],
+                              team_labels)
+    return placed_repertoire(teams, placed, load_repertoire(round_dir(out, r) / "evolve"))
 
 
 class _Cells(NamedTuple):
@@ -602,5 +635,6 @@ def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str
 
 
 __all__ = ["GrowthConfig", "GrowthProgress", "PlacedTeam", "Target", "choose_targets",
-           "place_teams", "played_view", "run_growth", "round_dir",
+           "place_teams", "placed_repertoire", "played_view", "round_repertoire", "run_growth",
+           "round_dir",
            "GROW_STATE_FILE", "LINEAGE_FILE"]
