@@ -315,6 +315,9 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     team_env = TeamEnv(cfg.train.scenario)
     nets = TeamNetworks(team_env.spec, cfg.train.network, cfg.train.train_matmul_dtype)
     trainer = make_seed_trainer(cfg, nets)
+    if snapshots and trainer.num_updates // (snapshots + 1) < 1:
+        raise ValueError(f"{snapshots} snapshots need at least {snapshots + 1} updates per "
+                         f"seed; train longer or take fewer")
     key = jax.random.PRNGKey(cfg.train.seed)
     k_init, k_test = jax.random.split(key)
     each = [base.params] * k if starts is None else list(starts)
@@ -328,13 +331,20 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     atomic_write_text(out / SEEDS_CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2) + "\n")
     states = trainer.init_each(*init_args)
     release_free_memory()
+    states, path = _train_seeds(trainer, run_updates, states, cfg.train.steps_per_update, k,
+                                snapshots, progress_chunks, on_progress)
+    if path:
+        _write_path(out, path, k, team_env.spec, cfg)
+    won, desc = jax.device_get(trainer.evaluate(states.params, k_test))
+    return _write_seeds(out, states.params, won, desc, cfg, team_env.spec, start_labels)
 
-    per_update = cfg.train.steps_per_update * k
-    total = trainer.num_updates
+
+def _train_seeds(trainer: SeedTrainer, run_updates, states, steps_per_update: int, k: int,
+                 snapshots: int, progress_chunks: int, on_progress) -> tuple[Any, list]:
+    """Every update of every seed in chunks, on the shared run loop; the snapshots along the
+    way as (env steps per seed, stacked params)."""
+    total, per_update = trainer.num_updates, steps_per_update * k
     every = total // (snapshots + 1) if snapshots else total
-    if every < 1:
-        raise ValueError(f"{snapshots} snapshots need at least {snapshots + 1} updates per "
-                         f"seed; train longer or take fewer")
     schedule = ChunkSchedule(total, every, max(1, total // progress_chunks))
     meter, path = RateMeter(0, per_update), []
     run = {"states": states, "loss": None}
@@ -348,27 +358,29 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
 
     def at_boundary(done: int) -> None:
         if done % every == 0 and len(path) < snapshots:
-            path.append((done * cfg.train.steps_per_update, jax.device_get(run["states"].params)))
+            path.append((done * steps_per_update, jax.device_get(run["states"].params)))
 
     def after_chunk(done: int, boundary: bool) -> None:
         on_progress(SeedsProgress(done * per_update, total * per_update, meter.rate(done),
                                   float(np.mean(run["loss"]))))
 
     run_chunks(schedule, 0, advance, at_boundary, after_chunk)
-    states = run["states"]
-    if path:
-        _write_path(out, path, k, team_env.spec, cfg)
-    won, desc = jax.device_get(trainer.evaluate(states.params, k_test))
+    return run["states"], path
+
+
+def _write_seeds(out: Path, params, won, desc, cfg: SeedsConfig, spec,
+                 start_labels: Optional[Sequence[str]]) -> list[dict]:
+    """seed_<i>.safetensors per seed, then seeds.csv, which marks the run complete."""
     rows = []
     for i, target in enumerate(cfg.targets):
-        seed_params = jax.tree.map(lambda x, i=i: x[i], states.params)
+        seed_params = jax.tree.map(lambda x, i=i: x[i], params)
         spread_target = cfg.spread_targets[i] if cfg.spread_targets else None
         extra = {"behaviour_target": target, "behaviour_weight": cfg.weight,
                  "init_policy": cfg.init_policy if start_labels is None else start_labels[i],
                  "test_win_rate": float(won[i])}
         if spread_target is not None:
             extra.update(spread_target=spread_target, spread_weight=cfg.spread_weight)
-        save_policy(out / seed_file(i), seed_params, team_env.spec, cfg.train.network,
+        save_policy(out / seed_file(i), seed_params, spec, cfg.train.network,
                     cfg.train.to_dict(), extra=extra)
         rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target,
                          target_ally_spread="" if spread_target is None else spread_target,
