@@ -297,19 +297,19 @@ def _read_placements(paths: Sequence[Path], labels: Sequence[str]) -> list[Place
 
 def round_seeds(seeds_dir: Path, r: int, scenario: str, network: NetworkConfig):
     """Round `r`'s seeds, then the snapshots along their training (path.csv, if any): the
-    teams, their labels and, per team, (seed index, env steps trained; None at the end)."""
+    teams, their labels and, per team, the index of the seed it is (or is a snapshot of)."""
     from qd_core.shaping import PATH_FILE
 
     teams, _ = load_seed_policies([str(seeds_dir)], scenario, network)
     labels = [f"round {r} seed {i}" for i in range(len(teams))]
-    where: list = [(i, None) for i in range(len(teams))]
+    seed_of = list(range(len(teams)))
     if (seeds_dir / PATH_FILE).is_file():
         for row in _read_csv(seeds_dir / PATH_FILE):
             team, _ = load_seed_policies([str(seeds_dir / row["file"])], scenario, network)
             teams += team
             labels.append(f"round {r} seed {row['seed']} at {int(row['env_steps']):,} steps")
-            where.append((int(row["seed"]), int(row["env_steps"])))
-    return teams, labels, where
+            seed_of.append(int(row["seed"]))
+    return teams, labels, seed_of
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -616,9 +616,9 @@ def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str
         info.append(dict(origin=label, origin_round="", start="", target_cell=""))
     for r in range(last + 1):
         targets = _read_csv(round_dir(out, r) / TARGETS_FILE)
-        teams, seed_labels, where = round_seeds(round_dir(out, r) / "seeds", r, scenario,
-                                                network)
-        for team, label, (i, _) in zip(teams, seed_labels, where):
+        teams, seed_labels, seed_of = round_seeds(round_dir(out, r) / "seeds", r, scenario,
+                                                  network)
+        for team, label, i in zip(teams, seed_labels, seed_of):
             origins.append(team)
             info.append(dict(origin=label, origin_round=r, start=targets[i]["start"],
                              target_cell=targets[i]["target_cell"]))
