@@ -78,7 +78,7 @@ def test_the_bundled_seeds_load_as_a_directory_of_the_bundled_size():
     params, network = load_seed_policies(["builtin:2s3z_seeds"], "2s3z")
     builtin = load_policy_checkpoint("builtin:2s3z")
     assert len(params) == 49 and network == builtin.network
-    folder = builtin.path.parent / "2s3z_seeds"
+    folder = resolve_policy_path("builtin:2s3z_seeds")
     table = pd.read_csv(folder / "seeds.csv")
     assert table["file"].tolist() == [f"seed_{i}.safetensors" for i in range(len(params))]
     for ref, run in table.groupby("init_policy"):  # each round ordered by target, as made

@@ -13,6 +13,8 @@ shapes, so a file from another config is refused rather than half-used.
 from __future__ import annotations
 
 import functools
+import importlib.metadata
+import importlib.util
 import json
 from pathlib import Path
 from typing import Any, Optional
@@ -33,7 +35,11 @@ from qmix_rl.networks import TeamNetworks, TeamParams
 FORMAT = "qmix_rl.policy"
 FORMAT_VERSION = 2  # 2: with a checksum (smax_runtime.fileio)
 BUILTIN_PREFIX = "builtin:"
-BUILTIN_DIR = Path(__file__).parent / "policies"
+BUILTIN_DIR = Path(__file__).parent / "policies"  # the pretrained teams qmix_rl ships
+# Other installed packages ship bundles too (qd_core ships shaped seed sets) and declare the
+# package that holds them under this entry-point group, so that `builtin:` finds them without
+# qmix_rl importing any package above it.
+BUNDLE_ENTRY_POINTS = "playstyle_qd.bundles"
 
 
 class CheckpointError(FileFormatError):
@@ -106,25 +112,42 @@ class PolicyCheckpoint:
         self.path: Path = path
 
 
+@functools.lru_cache(maxsize=1)
+def bundle_dirs() -> tuple[Path, ...]:
+    """The directories `builtin:<name>` looks in: qmix_rl's own, then each package declared
+    under the `playstyle_qd.bundles` entry-point group, in name order."""
+    dirs = [BUILTIN_DIR]
+    for entry in sorted(importlib.metadata.entry_points(group=BUNDLE_ENTRY_POINTS),
+                        key=lambda e: e.name):
+        spec = importlib.util.find_spec(entry.value)
+        if spec is not None and spec.submodule_search_locations:
+            dirs.extend(Path(d) for d in spec.submodule_search_locations)
+    return tuple(dirs)
+
+
+def bundled_names() -> list[str]:
+    """Every `builtin:` reference there is: the bundles' policy files and seed directories."""
+    names = set()
+    for d in bundle_dirs():
+        names.update(p.stem for p in d.glob("*.safetensors"))
+        names.update(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith("__"))
+    return sorted(BUILTIN_PREFIX + n for n in names)
+
+
 def resolve_policy_path(ref: str | Path) -> Path:
-    """A checkpoint path, or `builtin:<name>` for a policy shipped with qmix_rl (a file, or a
-    directory of seeds such as `builtin:2s3z_seeds`)."""
+    """A checkpoint path, or `builtin:<name>` for a bundled policy (a file, or a directory of
+    seeds such as `builtin:2s3z_seeds`), the first bundle directory that has it."""
     ref = str(ref)
-    if ref.startswith(BUILTIN_PREFIX):
-        name = ref[len(BUILTIN_PREFIX):]
-        path = BUILTIN_DIR / f"{name}.safetensors"
-        if not path.exists() and name and (BUILTIN_DIR / name).is_dir():
-            return BUILTIN_DIR / name
-        if not path.exists():
-            have = sorted([p.stem for p in BUILTIN_DIR.glob("*.safetensors")]
-                          + [p.name for p in BUILTIN_DIR.iterdir()
-                             if p.is_dir() and not p.name.startswith("__")])
-            raise CheckpointError(
-                f"no bundled policy {ref!r}; bundled policies: "
-                f"{', '.join(BUILTIN_PREFIX + h for h in have) or 'none'}"
-            )
-        return path
-    return Path(ref)
+    if not ref.startswith(BUILTIN_PREFIX):
+        return Path(ref)
+    name = ref[len(BUILTIN_PREFIX):]
+    for d in bundle_dirs() if name else ():
+        if (d / f"{name}.safetensors").exists():
+            return d / f"{name}.safetensors"
+        if (d / name).is_dir():
+            return d / name
+    raise CheckpointError(f"no bundled policy {ref!r}; bundled policies: "
+                          f"{', '.join(bundled_names()) or 'none'}")
 
 
 def policy_files(ref: str | Path) -> list[Path]:
