@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -70,11 +68,8 @@ def render(
 
     Example: qd render runs/evo --cells 22,32 --seed 0
     """
-    import jax
-
-    from playstyle_eval.render import render_gif
+    from playstyle_eval.render import render_elites
     from playstyle_eval.report import GIF_DIR
-    from smax_runtime.fileio import atomic_write_text
     from smax_runtime.env import TeamEnv
     from qmix_rl.networks import TeamNetworks
 
@@ -99,24 +94,12 @@ def render(
     except OSError as e:
         raise CliError(f"cannot create {gif_dir}: {e.strerror}") from None
     tags = _tags_by_cell(run_dir)
+    captions = {c: f"cell {c} | fitness {rep.fitness[c]:.3f}" + (f"\n{tags[c]}" if tags.get(c)
+                                                                else "") for c in chosen}
     team_env = TeamEnv(rep.spec.scenario)
-    nets = TeamNetworks(team_env.spec, rep.network)
-    key = jax.random.PRNGKey(seed)
-    meta_path = gif_dir / "gifs.json"
-    entries = {e["file"]: e for e in (json.loads(meta_path.read_text())
-                                      if meta_path.is_file() else [])}
-    for i, cell in enumerate(chosen, 1):
-        caption = f"cell {cell} | fitness {rep.fitness[cell]:.3f}"
-        if tags.get(cell):
-            caption += f"\n{tags[cell]}"
-        start = time.perf_counter()
-        path = render_gif(gif_dir / f"cell_{cell}.gif", team_env, nets, rep.elite(cell), key,
-                          caption=caption, fps=fps, compact=compact)
-        entries[path.name] = {"file": path.name, "cell": int(cell), "seed": seed,
-                              "caption": caption}
-        console.print(f"[{i}/{len(chosen)}] {path} ({time.perf_counter() - start:.1f} s)")
-    atomic_write_text(meta_path, json.dumps(sorted(entries.values(), key=lambda e: e["cell"]),
-                                            indent=2) + "\n")
+    render_elites(gif_dir, team_env, TeamNetworks(team_env.spec, rep.network),
+                  [(c, rep.elite(c)) for c in chosen], seed, captions, fps, compact,
+                  on_gif=lambda i, path, s: console.print(f"[{i}/{len(chosen)}] {path} ({s:.1f} s)"))
 
 
 def report(

@@ -10,6 +10,8 @@ its env 0; frames are then drawn on the host with PIL and written as a GIF by Pi
 from __future__ import annotations
 
 import functools
+import json
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -18,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from smax_runtime.fileio import atomic_write
+from smax_runtime.fileio import atomic_write, atomic_write_text
 from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import FIRST_ATTACK_ACTION
@@ -318,3 +320,30 @@ def render_gif(path: str | Path, team_env: TeamEnv, nets: TeamNetworks, params: 
     path = Path(path)
     atomic_write(path, write)
     return path
+
+
+GIFS_META_FILE = "gifs.json"  # what the report reads: file, cell, seed and caption per GIF
+
+
+def render_elites(gif_dir: Path, team_env: TeamEnv, nets: TeamNetworks, elites, seed: int,
+                  captions: dict[int, str], fps: int = DEFAULT_FPS, compact: bool = False,
+                  on_gif=lambda i, path, seconds: None) -> list[Path]:
+    """One GIF per (cell, params) of `elites`, as `gif_dir/cell_<i>.gif`, all on the episode
+    of PRNG seed `seed`; `gifs.json` keeps the entries of GIFs rendered before and records
+    these (written once, after the last GIF). `on_gif(i, path, seconds)` after each."""
+    key = jax.random.PRNGKey(seed)
+    meta_path = Path(gif_dir) / GIFS_META_FILE
+    entries = {e["file"]: e for e in (json.loads(meta_path.read_text())
+                                      if meta_path.is_file() else [])}
+    paths = []
+    for i, (cell, params) in enumerate(elites, 1):
+        start = time.perf_counter()
+        path = render_gif(Path(gif_dir) / f"cell_{cell}.gif", team_env, nets, params, key,
+                          caption=captions[cell], fps=fps, compact=compact)
+        entries[path.name] = {"file": path.name, "cell": int(cell), "seed": seed,
+                              "caption": captions[cell]}
+        paths.append(path)
+        on_gif(i, path, time.perf_counter() - start)
+    atomic_write_text(meta_path, json.dumps(sorted(entries.values(), key=lambda e: e["cell"]),
+                                            indent=2) + "\n")
+    return paths

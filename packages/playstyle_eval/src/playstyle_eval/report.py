@@ -23,6 +23,7 @@ from playstyle_eval.explorer import (
     EXPLORER_STYLE, elites_table_html, explorer_html, explorer_script, gif_src,
 )
 from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+from playstyle_eval.render import GIFS_META_FILE
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
 from playstyle_eval.tags import TagThresholds
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
@@ -207,7 +208,7 @@ def _gifs(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
     if not gifs:
         return _missing("GIFs", f"qd render {run_dir}")
     captions = {}
-    meta = gif_dir / "gifs.json"
+    meta = gif_dir / GIFS_META_FILE
     if meta.is_file():
         captions = {e["file"]: e["caption"] for e in json.loads(meta.read_text())}
     figs = [
