@@ -1,5 +1,5 @@
-"""The `qd` command: pretrain, seeds, evolve, grow, export-elite, reevaluate, league, render,
-report, run."""
+"""The `qd` command: pretrain, seeds, evolve, grow, export-elite, reevaluate, styles, league,
+render, report, run."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from qd_cli.evolve_cmd import evolve, export_elite
 from qd_cli.grow_cmd import grow
 from qd_cli.league_cmd import league
 from qd_cli.pretrain_cmd import pretrain
-from qd_cli.reevaluate_cmd import reevaluate
+from qd_cli.reevaluate_cmd import reevaluate, styles
 from qd_cli.render_cmd import render, report
 from qd_cli.run_cmd import run
 from qd_cli.seeds_cmd import seeds
@@ -29,7 +29,7 @@ app = typer.Typer(
 @app.callback()
 def _root() -> None:
     """Pipeline: qd pretrain / qd seeds -> qd evolve (or both by itself: qd grow) ->
-    qd reevaluate -> qd league -> qd render -> qd report, or all of it: qd run --preset demo."""
+    qd reevaluate (qd styles) -> qd league -> qd render -> qd report, or all of it: qd run --preset demo."""
 
 
 app.command()(pretrain)
@@ -38,6 +38,7 @@ app.command()(evolve)
 app.command()(grow)
 app.command("export-elite")(export_elite)
 app.command()(reevaluate)
+app.command()(styles)
 app.command()(league)
 app.command()(render)
 app.command()(report)

@@ -1,4 +1,5 @@
-"""`qd reevaluate`: every chosen elite on 512 fresh envs, with win rates and playstyle tags."""
+"""`qd reevaluate`: every chosen elite on 512 fresh envs, with win rates and playstyle tags;
+`qd styles`: the strongest team of each named playstyle, from that table."""
 
 from __future__ import annotations
 
@@ -70,6 +71,7 @@ def reevaluate(
     console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out} "
                   f"and {heatmap}")
     console.print(summarize_repertoire(table, thresholds.min_episode_share).line())
+    print_styles(table, thresholds.min_episode_share)
 
 
 def print_table(table) -> None:
@@ -95,3 +97,59 @@ def print_table(table) -> None:
     if not out.is_terminal:  # a pipe or log file gets a wide table instead of 80 columns
         out = Console(width=160)
     out.print(view)
+
+
+def print_styles(table, min_episode_share: float) -> None:
+    """The thesis' named playstyles and the strongest team that shows each (stdout)."""
+    from rich.console import Console
+
+    from playstyle_eval.styles import NAMED_STYLES, style_teams
+    from playstyle_eval.tags import TAG_LABELS
+
+    view = Table(title="Named playstyles: the strongest team that shows each",
+                 header_style="bold")
+    for name in ("playstyle", "cell", "plays in", "win rate (95% CI)", "fired in"):
+        view.add_column(name, justify="left" if name == "playstyle" else "right",
+                        no_wrap=True)
+    view.add_column("tags", min_width=20)
+    for style, team in zip(NAMED_STYLES, style_teams(table, min_episode_share)):
+        if team is None:
+            view.add_row(TAG_LABELS[style], "-", "-", "-", "never", "-")
+            continue
+        fired = f"{100 * team.share:.0f}%" + ("" if team.shown else " (not shown)")
+        view.add_row(team.label, str(team.cell), str(team.played_cell), team.win_rate_text(),
+                     fired, team.tags or "-")
+    out = Console()
+    if not out.is_terminal:
+        out = Console(width=160)
+    out.print(view)
+    out.print(f"A team shows a playstyle when its rule fired in at least "
+              f"{100 * min_episode_share:.0f}% of its battles; \"not shown\": no team does, "
+              f"and the row is the team in whose battles it fired most often.")
+
+
+def styles(
+    run_dir: Path = typer.Argument(..., help="A run directory with a re-evaluation."),
+    tags_config: Optional[Path] = typer.Option(
+        None, help="TOML file with a [tags] table; its min_episode_share decides 'shows'."),
+) -> None:
+    """For each playstyle the thesis names, the strongest re-evaluated team that shows it:
+    its cell, the cell where it plays, its win rate (95 % interval) and how often the style's
+    rule fired in its battles. Reads RUN_DIR/reevaluation.csv; plays nothing.
+
+    Example: qd styles runs/demo/evolve
+    """
+    from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+    from playstyle_eval.tags import TagConfigError, load_tag_thresholds
+    from qd_core.repertoire import RepertoireError
+
+    path = Path(run_dir) / REEVALUATION_FILE
+    if not path.is_file():
+        raise CliError(f"{path} does not exist: run `qd reevaluate {run_dir} --all-cells` "
+                       f"first")
+    try:
+        thresholds = load_tag_thresholds(tags_config)
+        table = read_reevaluation(path)
+    except (TagConfigError, RepertoireError) as e:
+        raise CliError(str(e)) from None
+    print_styles(table, thresholds.min_episode_share)

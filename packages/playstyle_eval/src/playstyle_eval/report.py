@@ -24,8 +24,9 @@ from playstyle_eval.explorer import (
 )
 from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
 from playstyle_eval.render import GIFS_META_FILE
+from playstyle_eval.styles import NAMED_STYLES, style_teams
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
-from playstyle_eval.tags import TagThresholds
+from playstyle_eval.tags import TAG_LABELS, TagThresholds
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
 from smax_runtime.fileio import atomic_write_text
 
@@ -130,6 +131,35 @@ def _repertoire_quality(run_dir: Path) -> str:
             "cell; grey cells hold no re-evaluated team; "
             f"<code>qd reevaluate {html.escape(str(run_dir))} --all-cells</code> covers every "
             "filled cell.</p>")
+
+
+def _styles(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
+    """The thesis' named playstyles, each with the strongest team that shows it and its GIF."""
+    path = run_dir / REEVALUATION_FILE
+    if not path.is_file():
+        return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
+    share = TagThresholds().min_episode_share
+    out = ["<table><tr><th>playstyle</th><th>team (plays in)</th><th>win rate (95% CI)</th>"
+           "<th>rule fired in</th><th>tags</th><th>episode</th></tr>"]
+    for style, team in zip(NAMED_STYLES, style_teams(read_reevaluation(path), share)):
+        if team is None:
+            out.append(f"<tr><td>{html.escape(TAG_LABELS[style])}</td><td colspan=5>the rule "
+                       "fired in no re-evaluated battle</td></tr>")
+            continue
+        gif = gif_dir / f"cell_{team.cell}.gif"
+        episode = (f'<img src="{html.escape(gif_src(gif, page_dir))}" alt="cell {team.cell}" '
+                   f'loading="lazy" width="160">' if gif.is_file() else
+                   f"<code>qd render {html.escape(str(run_dir))} --cells {team.cell}</code>")
+        fired = f"{100 * team.share:.0f}%" + ("" if team.shown else " (shown by no team: "
+                                                                      "the nearest)")
+        out.append(f"<tr><td>{html.escape(team.label)}</td><td>{team.cell} "
+                   f"({team.played_cell})</td><td>{team.win_rate_text()}</td><td>{fired}</td>"
+                   f"<td>{html.escape(team.tags or '-')}</td><td>{episode}</td></tr>")
+    out.append(f"</table><p>A team shows a playstyle when its rule fired in at least "
+               f"{100 * share:.0f}% of its re-evaluation battles; each row is the strongest "
+               f"such team (<code>qd styles {html.escape(str(run_dir))}</code> prints the "
+               f"same table).</p>")
+    return "".join(out)
 
 
 def _league(run_dir: Path) -> str:
@@ -240,6 +270,8 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
         _metrics_summary(run_dir),
         "<h2>Strong cells: the re-evaluated win rate where each team plays</h2>",
         _repertoire_quality(run_dir),
+        "<h2>Named playstyles: the strongest team that shows each</h2>",
+        _styles(run_dir, gif_dir, page_dir),
         "<h2>Explore: click a cell to see its team</h2>",
         _explorer(run_dir, gif_dir, page_dir),
         "<h2>Fitness over the grid</h2>",
