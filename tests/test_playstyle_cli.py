@@ -146,6 +146,20 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     np.testing.assert_array_equal(iio.imread(small / "cell_32.gif", index=None)[..., :3],
                                   iio.imread(plain, index=None)[..., :3])
 
+    # --styles: the team of each named playstyle; here cell 5 is made the only one that any
+    # style's rule fired for (Full aggression, in 90 % of its battles).
+    table = pd.read_csv(run_dir / "reevaluation.csv", keep_default_na=False)
+    table[[c for c in table.columns if c.startswith("tag_")]] = 0.0
+    table.loc[table["cell"] == 5, "tag_full_aggression"] = 0.9
+    styled = run_dir / "styled"
+    table.to_csv(styled.with_suffix(".csv"), index=False)
+    original = (run_dir / "reevaluation.csv").read_bytes()
+    (run_dir / "reevaluation.csv").write_bytes(styled.with_suffix(".csv").read_bytes())
+    result = invoke("render", run_dir, "--styles", "--out", str(styled))
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in styled.glob("*.gif")) == ["cell_5.gif"]
+    (run_dir / "reevaluation.csv").write_bytes(original)
+
     result = invoke("report", run_dir)
     assert result.exit_code == 0, result.output
     page = (run_dir / "report.html").read_text()

@@ -27,22 +27,36 @@ def _tags_by_cell(run_dir: Path) -> dict[int, str]:
     return {int(r["cell"]): str(r["tags"]) for r in table.to_dict("records")}
 
 
-def _strong_cells(run_dir: Path) -> list[int]:
-    """The stored cells of the teams that play in a strong cell, strongest first."""
+def _reevaluation(run_dir: Path, option: str):
     from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
-    from playstyle_eval.strong import strong_teams
     from qd_core.repertoire import RepertoireError
 
     path = Path(run_dir) / REEVALUATION_FILE
     if not path.is_file():
-        raise CliError(f"--strong needs the re-evaluation: run `qd reevaluate {run_dir} "
+        raise CliError(f"{option} needs the re-evaluation: run `qd reevaluate {run_dir} "
                        f"--all-cells` first")
     try:
-        kept = strong_teams(read_reevaluation(path)).sort_values(
-            ["win_rate", "cell"], ascending=[False, True])
+        return read_reevaluation(path)
     except (RepertoireError, ValueError) as e:
         raise CliError(f"cannot read {path}: {e}") from None
+
+
+def _strong_cells(run_dir: Path) -> list[int]:
+    """The stored cells of the teams that play in a strong cell, strongest first."""
+    from playstyle_eval.strong import strong_teams
+
+    kept = strong_teams(_reevaluation(run_dir, "--strong")).sort_values(
+        ["win_rate", "cell"], ascending=[False, True])
     return [int(c) for c in kept["cell"]]
+
+
+def _style_cells(run_dir: Path) -> list[int]:
+    """The stored cells of each named playstyle's team (qd styles), in style order."""
+    from playstyle_eval.styles import style_teams
+    from playstyle_eval.tags import TagThresholds
+
+    teams = style_teams(_reevaluation(run_dir, "--styles"), TagThresholds().min_episode_share)
+    return list(dict.fromkeys(t.cell for t in teams if t is not None))
 
 
 def render(
@@ -55,6 +69,9 @@ def render(
         False, help="Instead: the team of every strong cell where it plays (re-evaluated win "
                     "rate >= 80 %, from `qd reevaluate`), so that the report can show each "
                     "strong cell's GIF."),
+    styles: bool = typer.Option(
+        False, help="Also: the team of each named playstyle (as `qd styles` lists them), so "
+                    "that the report's playstyles table shows each one's GIF."),
     seed: int = typer.Option(0, help="PRNG seed of the episode (the same for every elite)."),
     out: Optional[Path] = typer.Option(None, help="GIF directory; default RUN_DIR/gifs."),
     fps: int = typer.Option(20, help="GIF frames per second (4 frames per env step)."),
@@ -76,12 +93,15 @@ def render(
     if fps < 1:
         raise CliError(f"--fps must be >= 1, got {fps}")
     rep = load_run_repertoire(run_dir)
-    if strong:
+    if strong or styles:
         if top is not None or cells is not None:
-            raise CliError("--strong renders every strong cell's team; drop --top / --cells")
-        chosen = _strong_cells(run_dir)
+            raise CliError("--strong and --styles choose the teams; drop --top / --cells")
+        chosen = _strong_cells(run_dir) if strong else []
+        if styles:
+            chosen += [c for c in _style_cells(run_dir) if c not in chosen]
         if not chosen:
-            console.print("no strong cell in the re-evaluation: no GIF to render")
+            console.print("no strong cell or named playstyle in the re-evaluation: no GIF "
+                          "to render")
             return
     else:
         chosen = choose_cells(rep, threshold, top, cells)
