@@ -129,6 +129,17 @@ def test_single_unit_tanking():
     ep = Episode()
     ep.health[:, 2] -= np.arange(T) * 5.0
     assert not fires("single_unit_tanking", ep)
+    # The tank draws the fire and dies at step 8; the team then takes more damage than it
+    # did, still inside the window: the tanking was before its death.
+    died = _tank(False)
+    died.health[:, 0] = 160.0
+    died.health[:9, 2] = 150.0 - np.arange(9) * 150.0 / 8
+    died.health[9:, 2], died.alive[9:, 2] = 0.0, False
+    died.health[9:, 0] = 160.0 - np.minimum((np.arange(T - 9) + 1) * 40.0, 160.0)
+    assert fires("single_unit_tanking", died)
+    # The same, but the others took as much as it while it lived: not tanking.
+    died.health[1:9, 1] = 150.0 - np.arange(1, 9) * 150.0 / 8
+    assert not fires("single_unit_tanking", died)
 
 
 def test_focus_fire():

@@ -24,7 +24,7 @@ or attacked):
   not the whole team walking through the enemy).
 - single_unit_tanking: in the first `tank_window` steps the ally that leads most often is
   `tank_lead` ahead of the other allies' centroid for `tank_min_steps` steps and takes at
-  least `tank_min_damage_share` of the damage the team takes in that window.
+  least `tank_min_damage_share` of the damage the team takes in that window while it lives.
 - focus_fire: on steps where at least two allies attack, the share of attackers aiming at
   the most-targeted enemy averages >= `focus_min_share`, over >= `focus_min_steps` steps.
 - retreat_reengage: an ally below `retreat_low_health` of its maximum health moves itself
@@ -245,9 +245,14 @@ def single_unit_tanking(ep, table, th, n_allies):
     leading = (lead >= th.tank_lead) & alive & early[:, None] & jnp.any(others, axis=-1)
     lead_steps = jnp.sum(leading, axis=0)
     tank = jnp.argmax(lead_steps)
-    # Damage taken between consecutive steps, inside the early window.
+    # Damage taken between consecutive steps, inside the early window and while the tank is
+    # alive: a charging zealot draws the fire for a dozen steps and dies, and the fight
+    # that follows its death is not its tanking (a hand-steered tank took 79-100 % of the
+    # team's damage while it lived and 35-40 % of the whole window's:
+    # playstyle_eval.scripted).
     health = ep.health[:, :n_allies]
-    damage = jnp.maximum(health[:-1] - health[1:], 0.0) * early[:-1, None]
+    counted = early[:-1] & alive[:-1, tank]
+    damage = jnp.maximum(health[:-1] - health[1:], 0.0) * counted[:, None]
     total = jnp.sum(damage)
     share = jnp.sum(damage[:, tank]) / jnp.maximum(total, 1e-6)
     return (lead_steps[tank] >= th.tank_min_steps) & (total > 0) & (

@@ -8,7 +8,7 @@ evaluation does not pay for storing trajectories.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -120,20 +120,35 @@ def greedy_rollout(
     """Play one episode in each of `num_envs` envs with greedy actions. Jittable;
     `num_envs` and `record` must be static. Steps after an env's episode ended are
     played on the frozen terminal state and count for nothing."""
+
+    def greedy(hidden, obs, avail, units, t):
+        hidden, q = nets.act_step(params.agent, hidden, obs, avail)
+        return hidden, jnp.argmax(q, axis=-1)
+
+    return play_rollout(team_env, greedy, nets.initial_hidden((num_envs,)), key, num_envs,
+                        record)
+
+
+def play_rollout(team_env: TeamEnv, act: Callable, hidden, key: jax.Array, num_envs: int,
+                 record: Record = Record()) -> RolloutResult:
+    """`greedy_rollout` with any actor: `act(hidden, obs, avail, units, t)` returns the next
+    hidden state and the allies' actions (E, allies) from the batched observations, action
+    masks and SMAX unit state (`units`: positions, health, alive, types, cooldowns) at step
+    `t`; `hidden` is its initial state (any pytree). Scripted teams play through it, so their
+    episodes are measured exactly as a policy's are."""
     spec = team_env.spec
     n_allies = spec.num_agents
     reset_keys, step_key = jax.random.split(key)
     obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(reset_keys, num_envs))
-    hidden = nets.initial_hidden((num_envs,))
     stats = _no_episodes(num_envs)
     active = jnp.ones((num_envs,), bool)
     step_env = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=False))
 
-    def step(carry, step_key_t):
+    def step(carry, xs):
+        step_key_t, t = xs
         obs, world, avail, env_state, hidden, active, stats = carry
-        hidden, q = nets.act_step(params.agent, hidden, obs, avail)
-        actions = jnp.argmax(q, axis=-1)
         units = env_state.state
+        hidden, actions = act(hidden, obs, avail, units, t)
         ally_alive = units.unit_alive[:, :n_allies]
         counted = ally_alive & active[:, None]
         is_move = actions < NUM_MOVE_ACTIONS
@@ -167,14 +182,15 @@ def greedy_rollout(
         return carry, out
 
     carry = (obs, world, avail, env_state, hidden, active, stats)
-    carry, out = jax.lax.scan(step, carry, jax.random.split(step_key, spec.max_steps))
+    steps = (jax.random.split(step_key, spec.max_steps), jnp.arange(spec.max_steps))
+    carry, out = jax.lax.scan(step, carry, steps)
     stats = carry[-1]
     trace = None
     if record.units:
-        pos, health, alive, actions, target, act = out["units"]
+        pos, health, alive, actions, target, act_ = out["units"]
         trace = UnitTrace(
             positions=pos, health=health, alive=alive, actions=actions, attack_target=target,
-            active=act, unit_types=env_state.state.unit_types,
+            active=act_, unit_types=env_state.state.unit_types,
             unit_teams=env_state.state.unit_teams,
         )
     return RolloutResult(stats=stats, transitions=out.get("transitions"), units=trace)
