@@ -142,7 +142,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_end_as_one_and_only_process_0_writes(tmp_path):
+def test_two_processes_end_as_one_and_only_process_0_writes(four_device_runs, tmp_path):
+    """The reference is the same run on 2 devices of one process (`evolve_2` of the
+    four-device runs)."""
     from helpers.multidevice_runs import EVOLVE, ITERATION
 
     args = [sys.executable, "-m", "qd_cli.main", *EVOLVE, "--total-steps", str(2 * ITERATION)]
@@ -152,16 +154,16 @@ def test_two_processes_end_as_one_and_only_process_0_writes(tmp_path):
          "--num-processes", "2", "--process-id", str(i)],
         env=env_with(1), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         for i in range(2)]
-    single = subprocess.run([*args, "--out", str(tmp_path / "single")], env=env_with(2),
-                            capture_output=True, text=True, timeout=900)
     outputs = [p.communicate(timeout=900)[0] for p in procs]
     for p, output in zip(procs, outputs):
         assert p.returncode == 0, output[-3000:]
     assert "on 2 cpu devices over 2 processes" in outputs[0]
-    assert single.returncode == 0, single.stderr[-3000:]
+    reference, exits = four_device_runs
+    assert exits["evolve_2"]["code"] == 0, exits["evolve_2"]["output"]
+    assert "on 2 cpu devices" in exits["evolve_2"]["output"]
     # Each process was given its own --out: the second one's stays unwritten.
     assert not (tmp_path / "process_1").exists()
     two = tensors(tmp_path / "process_0" / "repertoire.safetensors")
-    one = tensors(tmp_path / "single" / "repertoire.safetensors")
+    one = tensors(reference / "evolve_2" / "repertoire.safetensors")
     for name in one:
         np.testing.assert_array_equal(two[name], one[name], err_msg=name)
