@@ -51,3 +51,21 @@ def test_the_one_unit_and_kiting_rules_do_not_tag_the_other_styles(rates, style)
             assert rates[style][rule] < TH.min_episode_share, (rule, rates[style])
     if style == "mobile_ranged":  # kiting is not full aggression
         assert rates[style]["full_aggression"] < TH.min_episode_share
+
+
+def test_a_scripts_gif_episode_is_its_rollout_episode(tmp_path):
+    """The world ticks drawn for a script are the battle its rollout plays: the state before
+    every env step agrees to the bit, and the GIF is written."""
+    from playstyle_eval.render import write_gif
+    from playstyle_eval.scripted import scripted_episode
+
+    env, key = TeamEnv("2s3z"), jax.random.PRNGKey(5)
+    ticks = scripted_episode(env, "single_unit_tanking", key, TH.melee_max_range)
+    units = jax.device_get(jax.jit(lambda k: scripted_rollout(
+        env, "single_unit_tanking", k, 1, TH.melee_max_range))(key).units)
+    n, w = int(units.active[:, 0].sum()), env.env.world_steps_per_env_step
+    assert len(ticks.positions) == 1 + n * w
+    np.testing.assert_array_equal(ticks.positions[0:n * w:w], units.positions[:n, 0])
+    np.testing.assert_array_equal(ticks.health[0:n * w:w], units.health[:n, 0])
+    path = write_gif(tmp_path / "tank.gif", ticks, env, caption="script", size=160)
+    assert path.stat().st_size > 0

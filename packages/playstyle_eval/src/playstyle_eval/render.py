@@ -74,10 +74,11 @@ def _attack_targets(smax, state) -> jax.Array:
     return jnp.where(shooting, target, -1)
 
 
-@functools.lru_cache(maxsize=8)
-def _episode_fn(team_env: TeamEnv, nets: TeamNetworks):
-    """The jitted (params, key) -> whole padded episode for one (team_env, nets), cached so
-    that rendering many teams of the same shape compiles once."""
+def episode_program(team_env: TeamEnv, act, initial_hidden):
+    """The jitted (params, key) -> whole padded episode of one env, every world tick of it,
+    for an actor `act(params, hidden, obs, avail, units, t)` -> (hidden, actions) with the
+    batch-of-one initial state `initial_hidden` (qmix_rl.rollout.play_rollout's actor with
+    `params` first); `simulate_ticks` cuts it at the episode's end."""
     smax = team_env.env
 
     def unit_fields(state):
@@ -89,17 +90,17 @@ def _episode_fn(team_env: TeamEnv, nets: TeamNetworks):
         # enemy decisions and world ticks as the real step.
         return smax.step_env(k, s, team_env.actions_dict(a), get_state_sequence=True)
 
-    def run(params: TeamParams, key: jax.Array):
-        # A batch of one with greedy_rollout's key handling, so that both play one episode
+    def run(params, key: jax.Array):
+        # A batch of one with play_rollout's key handling, so that both play one episode
         # to the last bit.
         reset_keys, step_key = jax.random.split(key)
         obs, _, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(reset_keys, 1))
         step_env = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=False))
 
-        def step(carry, step_key_t):
+        def step(carry, xs):
+            step_key_t, t = xs
             obs, avail, env_state, hidden, active = carry
-            hidden, q = nets.act_step(params.agent, hidden, obs, avail)
-            actions = jnp.argmax(q, axis=-1)
+            hidden, actions = act(params, hidden, obs, avail, env_state.state, t)
             keys = jax.random.split(step_key_t, 1)
             n_obs, _, n_avail, n_state, _, done = step_env(keys, env_state, actions)
             ticks = jax.vmap(world_ticks)(keys, env_state, actions)
@@ -109,9 +110,10 @@ def _episode_fn(team_env: TeamEnv, nets: TeamNetworks):
             carry = (n_obs, n_avail, n_state, hidden, active & ~done)
             return carry, (unit_fields(jax.tree.map(lambda x: x[0], ticks)), active[0])
 
-        carry = (obs, avail, env_state, nets.initial_hidden((1,)), jnp.ones((1,), bool))
+        carry = (obs, avail, env_state, initial_hidden, jnp.ones((1,), bool))
+        steps = team_env.spec.max_steps
         _, (ticks, active) = jax.lax.scan(
-            step, carry, jax.random.split(step_key, team_env.spec.max_steps))
+            step, carry, (jax.random.split(step_key, steps), jnp.arange(steps)))
         reset = jax.tree.map(lambda x: x[0], env_state.state)
         return unit_fields(reset), ticks, active, reset.unit_types, reset.unit_teams
 
@@ -121,11 +123,21 @@ def _episode_fn(team_env: TeamEnv, nets: TeamNetworks):
     return jax.jit(run, compiler_options={"xla_backend_optimization_level": 1})
 
 
-def simulate_episode(team_env: TeamEnv, nets: TeamNetworks, params: TeamParams,
-                     key: jax.Array) -> EpisodeTicks:
-    """Every world tick of the greedy episode that `greedy_rollout(team_env, nets, params,
-    key, 1)` plays for its env 0, cut at the episode's end (see EpisodeTicks)."""
-    out = jax.device_get(_episode_fn(team_env, nets)(params, key))
+@functools.lru_cache(maxsize=8)
+def _episode_fn(team_env: TeamEnv, nets: TeamNetworks):
+    """The greedy policy's episode program for one (team_env, nets), cached so that
+    rendering many teams of the same shape compiles once."""
+
+    def greedy(params: TeamParams, hidden, obs, avail, units, t):
+        hidden, q = nets.act_step(params.agent, hidden, obs, avail)
+        return hidden, jnp.argmax(q, axis=-1)
+
+    return episode_program(team_env, greedy, nets.initial_hidden((1,)))
+
+
+def simulate_ticks(program, params, key: jax.Array) -> EpisodeTicks:
+    """Run an `episode_program` and cut its padded output at the episode's end."""
+    out = jax.device_get(program(params, key))
     reset, ticks, active, types, teams = out
     length = int(np.sum(active))  # active steps form a prefix
     w = ticks[0].shape[1]
@@ -134,6 +146,13 @@ def simulate_episode(team_env: TeamEnv, nets: TeamNetworks, params: TeamParams,
     env_step = np.concatenate([[0], np.repeat(np.arange(1, length + 1), w)])
     return EpisodeTicks(*fields, env_step=env_step, tick=np.arange(len(env_step)),
                         unit_types=types, unit_teams=teams.astype(np.int32))
+
+
+def simulate_episode(team_env: TeamEnv, nets: TeamNetworks, params: TeamParams,
+                     key: jax.Array) -> EpisodeTicks:
+    """Every world tick of the greedy episode that `greedy_rollout(team_env, nets, params,
+    key, 1)` plays for its env 0, cut at the episode's end (see EpisodeTicks)."""
+    return simulate_ticks(_episode_fn(team_env, nets), params, key)
 
 
 def _font(px: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
@@ -306,8 +325,16 @@ def render_gif(path: str | Path, team_env: TeamEnv, nets: TeamNetworks, params: 
     at `path` is replaced. `compact` makes the file ~2.4x smaller (unchanged pixels become
     transparent) for ~1 ms more a frame, ~0.35 s for a 100-step episode."""
     _check_ticks_per_frame(team_env, ticks_per_frame)  # before the costly part
-    frames = _draw(simulate_episode(team_env, nets, params, key), team_env, caption, size,
-                   ticks_per_frame)
+    return write_gif(path, simulate_episode(team_env, nets, params, key), team_env, caption,
+                     fps, size, ticks_per_frame, compact)
+
+
+def write_gif(path: str | Path, ticks: EpisodeTicks, team_env: TeamEnv, caption: str = "",
+              fps: int = DEFAULT_FPS, size: int = 480,
+              ticks_per_frame: int = DEFAULT_TICKS_PER_FRAME, compact: bool = False) -> Path:
+    """Draw and atomically write a simulated episode as a looping GIF (see `render_gif`)."""
+    _check_ticks_per_frame(team_env, ticks_per_frame)
+    frames = _draw(ticks, team_env, caption, size, ticks_per_frame)
     delay = round(1000 / fps)
     durations = [delay] * (len(frames) - 1) + [max(delay, END_HOLD_MS)]
 

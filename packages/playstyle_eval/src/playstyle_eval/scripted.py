@@ -18,6 +18,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from playstyle_eval.render import EpisodeTicks, episode_program, simulate_ticks
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, STOP_ACTION, RolloutResult, Record, play_rollout
 from smax_runtime.env import TeamEnv
 
@@ -131,11 +132,8 @@ SCRIPTS: dict[str, Callable] = {
 }
 
 
-def scripted_rollout(team_env: TeamEnv, style: str, key: jax.Array, num_envs: int,
-                     melee_max_range: float, record: Record = Record(units=True)
-                     ) -> RolloutResult:
-    """`num_envs` episodes of the team steered by `style`'s script (SCRIPTS). Jittable with
-    `style`, `num_envs` and `record` static."""
+def script_actor(team_env: TeamEnv, style: str, melee_max_range: float) -> Callable:
+    """`style`'s script as a `play_rollout` actor over a batch of envs."""
     script = SCRIPTS[style]
     melee = jnp.asarray(team_env.env.unit_type_attack_ranges) < melee_max_range
     reload = jnp.asarray(team_env.env.unit_type_weapon_cooldowns, jnp.float32)
@@ -148,4 +146,22 @@ def scripted_rollout(team_env: TeamEnv, style: str, key: jax.Array, num_envs: in
     def act(hidden, obs, avail, units, t):
         return hidden, jax.vmap(one_env, in_axes=(0, 0, None))(units, avail, t)
 
+    return act
+
+
+def scripted_rollout(team_env: TeamEnv, style: str, key: jax.Array, num_envs: int,
+                     melee_max_range: float, record: Record = Record(units=True)
+                     ) -> RolloutResult:
+    """`num_envs` episodes of the team steered by `style`'s script (SCRIPTS). Jittable with
+    `style`, `num_envs` and `record` static."""
+    act = script_actor(team_env, style, melee_max_range)
     return play_rollout(team_env, act, jnp.zeros((num_envs,)), key, num_envs, record)
+
+
+def scripted_episode(team_env: TeamEnv, style: str, key: jax.Array,
+                     melee_max_range: float) -> EpisodeTicks:
+    """Every world tick of env 0 of `scripted_rollout(..., key, 1, ...)`, for a GIF
+    (`playstyle_eval.render.write_gif`)."""
+    act = script_actor(team_env, style, melee_max_range)
+    program = episode_program(team_env, lambda _, *a: act(*a), jnp.zeros((1,)))
+    return simulate_ticks(program, None, key)
