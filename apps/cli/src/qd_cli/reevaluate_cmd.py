@@ -90,19 +90,20 @@ def print_table(table) -> None:
             f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
             f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r["tags"] or "-",
         )
-    # stdout, not the stderr console: the table is the command's result.
+    _result_console().print(view)
+
+
+def _result_console():
+    """stdout, not the stderr console: a table is the command's result; a pipe or log file
+    gets a wide table instead of 80 columns."""
     from rich.console import Console
 
     out = Console()
-    if not out.is_terminal:  # a pipe or log file gets a wide table instead of 80 columns
-        out = Console(width=160)
-    out.print(view)
+    return out if out.is_terminal else Console(width=160)
 
 
 def print_styles(table, min_episode_share: float) -> None:
     """The thesis' named playstyles and the strongest team that shows each (stdout)."""
-    from rich.console import Console
-
     from playstyle_eval.styles import NAMED_STYLES, style_teams
     from playstyle_eval.tags import TAG_LABELS
 
@@ -119,9 +120,7 @@ def print_styles(table, min_episode_share: float) -> None:
         fired = f"{100 * team.share:.0f}%" + ("" if team.shown else " (not shown)")
         view.add_row(team.label, str(team.cell), str(team.played_cell), team.win_rate_text(),
                      fired, team.tags or "-")
-    out = Console()
-    if not out.is_terminal:
-        out = Console(width=160)
+    out = _result_console()
     out.print(view)
     out.print(f"A team shows a playstyle when its rule fired in at least "
               f"{100 * min_episode_share:.0f}% of its battles; \"not shown\": no team does, "

@@ -26,7 +26,7 @@ from smax_runtime.env import TeamEnv
 MOVES = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])
 # How far past the enemy centroid a flanker walks (the flanking rules ask for 1.0).
 FLANK_GOAL = 3.0
-# How long the rest of a tanking team falls back (the tanking rule looks at 30 steps).
+# How long the rest of a tanking team holds back (the tanking rule looks at 30 steps).
 TANK_HOLD_STEPS = 30
 
 
@@ -51,18 +51,19 @@ class _View:
         ally = self.alive[:n_allies].astype(jnp.float32)
         self.enemy_centre = (enemy @ self.pos[n_allies:]) / jnp.maximum(enemy.sum(), 1.0)
         self.ally_centre = (ally @ self.pos[:n_allies]) / jnp.maximum(ally.sum(), 1.0)
+        # (allies, enemies) distances
+        self.distance = jnp.linalg.norm(self.pos[:n_allies, None] - self.pos[None, n_allies:],
+                                        axis=-1)
 
     def nearest_enemy(self) -> jax.Array:
         """(allies,) index of each ally's nearest alive enemy."""
-        d = jnp.linalg.norm(self.pos[:self.n, None] - self.pos[None, self.n:], axis=-1)
-        return jnp.argmin(jnp.where(self.alive[None, self.n:], d, jnp.inf), axis=-1)
+        return jnp.argmin(jnp.where(self.alive[None, self.n:], self.distance, jnp.inf), axis=-1)
 
     def engage(self) -> jax.Array:
         """Attack the nearest enemy in range, else walk toward the nearest enemy."""
         n_enemies = self.pos.shape[0] - self.n
         attack_ok = self.avail[:, FIRST_ATTACK_ACTION:FIRST_ATTACK_ACTION + n_enemies]
-        d = jnp.linalg.norm(self.pos[:self.n, None] - self.pos[None, self.n:], axis=-1)
-        in_range = jnp.where(attack_ok.astype(bool), d, jnp.inf)
+        in_range = jnp.where(attack_ok.astype(bool), self.distance, jnp.inf)
         target = jnp.argmin(in_range, axis=-1)
         nearest = self.pos[self.n:][self.nearest_enemy()]
         walk = toward(nearest - self.pos[:self.n])
@@ -88,8 +89,8 @@ def mobile_ranged(v: _View, t) -> jax.Array:
     shoot (or close in) otherwise; melee allies engage."""
     away = toward(v.pos[:v.n] - v.pos[v.n:][v.nearest_enemy()])
     reloading = v.cooldown[:v.n] > 0.5 * v.weapon_cooldown[:v.n]
-    kite = jnp.where(reloading, away, v.engage())
-    return jnp.where(v.melee[:v.n], v.engage(), kite)
+    engage = v.engage()
+    return jnp.where(v.melee[:v.n] | ~reloading, engage, away)
 
 
 def _flank(v: _View, melee: bool) -> jax.Array:
@@ -100,8 +101,9 @@ def _flank(v: _View, melee: bool) -> jax.Array:
     flanker = v.first(melee)
     goal = v.enemy_centre + FLANK_GOAL * axis
     there = jnp.dot(v.pos[flanker] - v.enemy_centre, axis) >= FLANK_GOAL - 0.5
-    own = jnp.where(there, v.engage()[flanker], toward(goal - v.pos[flanker]))
-    return v.engage().at[flanker].set(own)
+    engage = v.engage()
+    own = jnp.where(there, engage[flanker], toward(goal - v.pos[flanker]))
+    return engage.at[flanker].set(own)
 
 
 def flanking_melee(v: _View, t) -> jax.Array:
