@@ -21,7 +21,7 @@ the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
         --seed-policy builtin:2s3z
 
 `--grow` measures `qd grow` from the seed policies instead (its defaults, or
-`--seeds-per-round`, `--seed-steps`, `--iterations`), with `--budget-s` as its budget, and
+`--seeds-per-round`, `--seed-steps`, `--iterations`, `--consolidate-from`), with `--budget-s` as its budget, and
 prints the same counts for the repertoire the run would have left had it stopped after each
 round it finished (`qd_core.growth.round_repertoire`), at the run time that round ended
 (re-evaluated after the run, not charged):
@@ -87,6 +87,7 @@ def main() -> None:
     ap.add_argument("--seeds-per-round", type=int, default=GrowthConfig().seeds_per_round)
     ap.add_argument("--seed-steps", type=float, default=GrowthConfig().seeds.train.total_steps)
     ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
+    ap.add_argument("--consolidate-from", type=float, default=GrowthConfig().consolidate_from)
     args = ap.parse_args()
     if args.grow:
         return measure_growth(args)
@@ -161,7 +162,7 @@ def measure_growth(args) -> None:
     cfg = GrowthConfig(init_policies=tuple(args.seed_policy or ["builtin:2s3z"]), rounds=10**6,
                        budget_minutes=args.budget_s / 60, seed=args.seed).with_options(
         seeds_per_round=args.seeds_per_round, evolve_iterations=args.iterations,
-        seed_steps=int(args.seed_steps))
+        consolidate_from=args.consolidate_from, seed_steps=int(args.seed_steps))
     out = tempfile.mkdtemp(prefix="bench-grow-")
     print(f"qd grow from {list(cfg.init_policies)}: {cfg.seeds_per_round} seeds x "
           f"{cfg.seeds.train.total_steps:,} steps and {cfg.evolve_iterations} iterations per "

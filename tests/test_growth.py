@@ -83,6 +83,38 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     assert choose_targets([team(0, 42, 0.5)], {}, 8, 0.8, 2, 3.0) == []  # nothing strong
 
 
+def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_targets():
+    placed = [
+        team(0, 42, 0.95),  # strong
+        team(1, 43, 0.70),  # next to 42 and good enough: trained in its own cell
+        team(2, 77, 0.75),  # far from anything strong: trained in its own cell
+        team(3, 78, 0.40),  # too weak to start from
+        team(4, 77, 0.60),  # plays in 77 too, weaker: not the start of anything
+    ]
+    off = choose_targets(placed, {}, 20, 0.8, 2, reach=1.0)
+    assert {t.aim for t in off} == {"neighbour"} and 77 not in {t.cell for t in off}
+    targets = choose_targets(placed, {77: 1}, 20, 0.8, 2, reach=1.5, consolidate_from=0.65)
+    cells = [t.cell for t in targets]
+    by_cell = {t.cell: t for t in targets}
+    # Own-cell targets first by attempts (77 was tried once), then the stronger team;
+    # alternating with the neighbour targets, whose order is unchanged without 43.
+    neighbour_order = [t.cell for t in off if t.cell != 43]
+    assert cells[:4] == [43, neighbour_order[0], 77, neighbour_order[1]]
+    assert cells[4:] == neighbour_order[2:]
+    assert by_cell[43].aim == by_cell[77].aim == "own cell"
+    assert by_cell[43].start.team == 1 and by_cell[77].start.team == 2
+    assert by_cell[77].attempt == 2
+    # The shaping target overshoots the cell's centre from where the team plays.
+    centre = np.asarray(grid_centroids())[43]
+    assert by_cell[43].movement_share == pytest.approx(centre[0])  # it plays at the centre
+    assert 78 not in cells  # no strong neighbour, and its own team is too weak
+    # With nothing strong at all, the own-cell targets are all there is.
+    alone = choose_targets(placed[1:], {}, 1, 0.8, 2, 1.5, consolidate_from=0.65)
+    assert [(t.cell, t.aim) for t in alone] == [(77, "own cell")]
+    with pytest.raises(ValueError, match="consolidate_from"):
+        GrowthConfig(consolidate_from=0.9).validate()
+
+
 def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
     """A seed that plays better than the repertoire's team of its cell replaces it, a weaker
     seed is dropped, and a seed in a cell of its own is kept: the population is the played

@@ -37,6 +37,10 @@ class GrowOptions:
     path_snapshots = Annotated[int, typer.Option(
         help=("Teams kept along each seed's training, evenly spaced, placed with the seeds: "
               "the strong cells a seed passes on its way count too (0: only where it ends)."))]
+    consolidate_from = Annotated[float, typer.Option(
+        help=("Also aim at every cell whose own team wins at least this share of its placement "
+              "battles but is not strong, by training that team toward its own cell "
+              "(0: only cells next to strong ones)."))]
     placement_envs = Annotated[int, typer.Option(
         help="Fresh envs each team is placed on per round.")]
     strong_win_rate = Annotated[float, typer.Option(
@@ -62,6 +66,7 @@ def grow(
     seed_steps: GrowOptions.seed_steps = format_count(_D.seeds.train.total_steps),
     iterations: GrowOptions.iterations = _D.evolve_iterations,
     path_snapshots: GrowOptions.path_snapshots = _D.path_snapshots,
+    consolidate_from: GrowOptions.consolidate_from = _D.consolidate_from,
     placement_envs: GrowOptions.placement_envs = _D.placement_envs,
     strong_win_rate: GrowOptions.strong_win_rate = _D.strong_win_rate,
     reach: GrowOptions.reach = _D.reach,
@@ -106,8 +111,8 @@ def _new_config(o: dict) -> GrowthConfig:
             init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
             seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
-                                 "path_snapshots", "placement_envs", "strong_win_rate", "reach", "max_attempts",
-                                 "seed")})
+                                 "path_snapshots", "consolidate_from", "placement_envs",
+                                 "strong_win_rate", "reach", "max_attempts", "seed")})
         cfg.validate()
         starting_teams(cfg.init_policies)  # a clear error before the directory is made
     return cfg

@@ -268,6 +268,10 @@ class GrowthConfig:
     # Teams kept along each seed's training (qd_core.shaping.run_seeds): a seed passes
     # through cells on its way to its target, and the strong teams it passed count too.
     path_snapshots: int = 4
+    # > 0: a cell whose own team wins at least this share of its placement battles (but is
+    # not strong) is a target too, reached by training that team toward its own cell
+    # (qd_core.growth.choose_targets); such targets alternate with the neighbour ones.
+    consolidate_from: float = 0.0
     placement_envs: int = 128
     strong_win_rate: float = STRONG_WIN_RATE
     seed: int = 0
@@ -290,6 +294,9 @@ class GrowthConfig:
             raise ValueError(f"budget_minutes must be >= 0 (0: none), got {self.budget_minutes}")
         if self.reach < 1:
             raise ValueError(f"reach must be >= 1 (1 aims at the cell centre), got {self.reach}")
+        if not 0 <= self.consolidate_from < self.strong_win_rate:
+            raise ValueError(f"consolidate_from is a win rate in [0, strong_win_rate) (0: off), "
+                             f"got {self.consolidate_from}")
         if not 0 <= self.strong_win_rate <= 1:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
@@ -321,6 +328,7 @@ class GrowthConfig:
         if unknown:
             raise ValueError(f"unknown growth settings: {sorted(unknown)}")
         d.setdefault("path_snapshots", 0)  # a run recorded without the setting took none
+        d.setdefault("consolidate_from", 0.0)  # ... and aimed at no team's own cell
         seeds = dict(d.pop("seeds"))
         seeds["train"] = PretrainConfig.from_dict(seeds["train"])
         return cls(seeds=SeedsConfig(**seeds), evolve=EvolveConfig.from_dict(d.pop("evolve")),

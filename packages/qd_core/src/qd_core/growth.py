@@ -105,6 +105,14 @@ class Target:
     movement_share: float  # the shaping targets
     ally_spread: float
     attempt: int  # 1 for a cell's first try
+    aim: str = "neighbour"  # AIM_NEIGHBOUR or AIM_OWN_CELL
+
+
+# A target is reached either from a strong neighbour, which the shaping moves a cell, or,
+# where a weaker team already plays there, by that team trained toward its own cell: it
+# need not move, only win more.
+AIM_NEIGHBOUR = "neighbour"
+AIM_OWN_CELL = "own cell"
 
 
 def played_view(placed: Sequence[PlacedTeam]) -> dict[int, PlacedTeam]:
@@ -127,31 +135,49 @@ def neighbours(cell: int, grid_shape: tuple[int, int] = GRID_SHAPE) -> list[tupl
     return out
 
 
+def _rank(team: PlacedTeam) -> tuple:
+    return (-team.win_rate, -team.fitness, team.team)
+
+
 def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count: int,
                    strong_win_rate: float, max_attempts: int, reach: float,
-                   grid_shape: tuple[int, int] = GRID_SHAPE) -> list[Target]:
-    """The round's targets (module docstring, step 2), at most `count`."""
+                   grid_shape: tuple[int, int] = GRID_SHAPE,
+                   consolidate_from: float = 0.0) -> list[Target]:
+    """The round's targets (module docstring, step 2), at most `count`.
+
+    With `consolidate_from` > 0, a cell whose own team wins at least that often (and less
+    than `strong_win_rate`) is aimed at from that team (AIM_OWN_CELL) rather than from a
+    neighbour; such cells are ranked by attempts, then the stronger team, and the round
+    takes them and the neighbour targets alternately, an own-cell target first."""
     view = played_view(placed)
     strong = {c: t for c, t in view.items() if t.win_rate >= strong_win_rate}
+    open_cells = {c for c in range(grid_shape[0] * grid_shape[1])
+                  if c not in strong and attempts.get(c, 0) < max_attempts}
+    own = {c: t for c, t in view.items()
+           if c in open_cells and consolidate_from > 0 and t.win_rate >= consolidate_from}
     # cell -> (diagonal from its best start, start); the best start is the strongest.
     options: dict[int, tuple[bool, PlacedTeam]] = {}
     for cell, team in strong.items():
         for n, diagonal in neighbours(cell, grid_shape):
-            if n in strong or attempts.get(n, 0) >= max_attempts:
+            if n not in open_cells or n in own:
                 continue
-            known = options.get(n)
-            rank = (-team.win_rate, -team.fitness, team.team)
-            if known is None or rank < (-known[1].win_rate, -known[1].fitness, known[1].team):
+            if n not in options or _rank(team) < _rank(options[n][1]):
                 options[n] = (diagonal, team)
-    ranked = sorted(options.items(), key=lambda kv: (
-        attempts.get(kv[0], 0), kv[1][0], -kv[1][1].win_rate, -kv[1][1].fitness, kv[0]))
+    by_neighbour = [(cell, start, AIM_NEIGHBOUR) for cell, (_, start) in sorted(
+        options.items(), key=lambda kv: (attempts.get(kv[0], 0), kv[1][0], *_rank(kv[1][1])[:2],
+                                         kv[0]))]
+    by_own = [(cell, start, AIM_OWN_CELL) for cell, start in sorted(
+        own.items(), key=lambda kv: (attempts.get(kv[0], 0), *_rank(kv[1])[:2], kv[0]))]
+    chosen = [x for pair in zip(by_own, by_neighbour) for x in pair]
+    shorter = min(len(by_own), len(by_neighbour))
+    chosen += by_own[shorter:] + by_neighbour[shorter:]
     centroids = np.asarray(grid_centroids(grid_shape))
     targets = []
-    for cell, (_, start) in ranked[:count]:
+    for cell, start, aim_kind in chosen[:count]:
         aim = np.array([start.movement_share, start.ally_spread])
         aim = np.clip(aim + reach * (centroids[cell] - aim), 0.0, 1.0)
         targets.append(Target(cell, start, float(aim[0]), float(aim[1]),
-                              attempts.get(cell, 0) + 1))
+                              attempts.get(cell, 0) + 1, aim_kind))
     return targets
 
 
@@ -259,7 +285,7 @@ def _read_population(rdir: Path) -> tuple[list[TeamParams], list[str]]:
 PLACEMENT_COLUMNS = ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness",
                      "movement_share", "ally_spread")
 TARGET_COLUMNS = ("seed", "target_cell", "attempt", "start", "start_played_cell",
-                  "start_win_rate", "target_movement_share", "target_ally_spread")
+                  "start_win_rate", "target_movement_share", "target_ally_spread", "aim")
 
 
 def _attempts(out: Path, r: int) -> dict[int, int]:
@@ -391,13 +417,15 @@ class _Growth:
         placed = place_teams(teams, team_labels, stored, self.scenario, self.network,
                              cfg.placement_envs, placement_key(cfg.seed, r))
         targets = choose_targets(placed, _attempts(self.out, r), cfg.seeds_per_round,
-                                 cfg.strong_win_rate, cfg.max_attempts, cfg.reach)
+                                 cfg.strong_win_rate, cfg.max_attempts, cfg.reach,
+                                 consolidate_from=cfg.consolidate_from)
         atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
         atomic_write_csv(rdir / TARGETS_FILE, TARGET_COLUMNS, [dict(
             seed=i, target_cell=t.cell, attempt=t.attempt, start=t.start.label,
             start_played_cell=t.start.played_cell, start_win_rate=t.start.win_rate,
             target_movement_share=round(t.movement_share, 4),
-            target_ally_spread=round(t.ally_spread, 4)) for i, t in enumerate(targets)])
+            target_ally_spread=round(t.ally_spread, 4), aim=t.aim)
+            for i, t in enumerate(targets)])
         strong = sum(t.win_rate >= cfg.strong_win_rate for t in played_view(placed).values())
         self.done(r, "place")
         self.report(r, "place", f"{strong} strong cells where the teams play; "
