@@ -113,7 +113,6 @@ def pad_to_multiple(tree, n: int, multiple: int):
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]), tree)
 
 
-@lru_cache(maxsize=4)
 def _each_genotype(score_one: Callable, mesh: Mesh) -> Callable:
     """score_one(params, key) as (genotypes, key) -> its results stacked, one key of the
     split per genotype. Each device scores whole genotypes: a genotype's episodes,
@@ -207,6 +206,7 @@ def _make_run_iterations(cfg: EvolveConfig, map_elites, rescore: Callable,
     return run_iterations
 
 
+@lru_cache(maxsize=4)
 def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     team_env = TeamEnv(cfg.scenario)
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
