@@ -74,6 +74,14 @@ def started(evolution, tiny_nets):
     return seed, population, k_init, evolution.init(population, k_init)
 
 
+def test_runs_that_differ_in_length_seed_or_checkpoints_share_their_programs(evolution):
+    """A resumed run, a growth run's rounds and a pipeline's stages build and compile a
+    config's programs once per process; another scoring size is another program."""
+    longer = replace(CFG, seed=7, total_steps=2 * CFG.total_steps, checkpoint_every=1)
+    assert make_evolution(longer) is evolution
+    assert make_evolution(replace(CFG, num_envs=4)) is not evolution
+
+
 def test_seed_policy_enters_the_initial_repertoire(started, evolution):
     seed, population, k_init, (repertoire, _, _) = started
     # MAPElites.init scores the population with the second half of its key split.

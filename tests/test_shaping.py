@@ -187,3 +187,25 @@ def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
     assert tight < before[0, 1] - 0.1, (before, tight, wide)
     wide_now, tight_now = trained_spreads((1.0, 0.0))  # the same seeds, targets swapped
     assert wide_now > tight_now + 0.3, (wide_now, tight_now)
+
+
+def test_runs_that_differ_only_in_targets_or_seed_share_their_programs():
+    """A growth run's rounds and a pipeline's stages train again with other targets and
+    seeds: they build (and compile) the programs once per process. Another count of seeds
+    or another training size is another program."""
+    from dataclasses import replace
+
+    from qd_core.shaping import _program_config, _seed_programs
+    from qmix_rl.pretrain import pretraining_programs
+
+    cfg = SeedsConfig(targets=(0.2, 0.6), spread_targets=(0.3, 0.5), train=tiny_config())
+    other = replace(cfg, targets=(0.9, 0.1), spread_targets=(0.8, 0.2),
+                    train=replace(cfg.train, seed=5))
+    programs = _seed_programs(_program_config(cfg))
+    assert _seed_programs(_program_config(other)) is programs
+    assert _seed_programs(_program_config(replace(cfg, targets=(0.2,), spread_targets=(0.3,)))
+                          ) is not programs
+    assert pretraining_programs(tiny_config()) is pretraining_programs(
+        tiny_config(seed=3, test_every=0.25))
+    assert pretraining_programs(tiny_config(num_envs=16)) is not pretraining_programs(
+        tiny_config())

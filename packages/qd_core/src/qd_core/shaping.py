@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
@@ -241,11 +242,32 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     return SeedTrainer(init, init_each, run_updates, evaluate, train.num_updates)
 
 
+@lru_cache(maxsize=2)
 def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable:
-    """`run_updates` compiled before the replay buffers exist (see train.compile_updates)."""
+    """`run_updates` compiled before the replay buffers exist (see train.compile_updates);
+    kept per trainer and state shapes, so that a process compiles it once."""
     compiled = trainer.run_updates.lower(template, 1).compile()
     release_free_memory()
     return compiled
+
+
+def _program_config(cfg: SeedsConfig) -> SeedsConfig:
+    """`cfg` with what `run_seeds`' programs take as arguments, not constants, set to fixed
+    values: the targets (their count stays), the seed and the test schedule."""
+    k = len(cfg.targets)
+    return replace(cfg, targets=(0.0,) * k, spread_targets=(0.0,) * k if cfg.spread_targets
+                   else (), train=replace(cfg.train, seed=0, test_every=1.0))
+
+
+@lru_cache(maxsize=2)
+def _seed_programs(cfg: SeedsConfig) -> tuple[TeamEnv, SeedTrainer]:
+    """The env and a seed trainer for `run_seeds`, shared by runs of one program config
+    (`_program_config`): a growth run's rounds, which differ in their targets and seed,
+    build and compile their shaping once. `run_seeds` uses only the trainer's pieces that
+    take the targets as arguments (`init_each`, `run_updates`, `evaluate`)."""
+    team_env = TeamEnv(cfg.train.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.train.network, cfg.train.train_matmul_dtype)
+    return team_env, make_seed_trainer(cfg, nets)
 
 
 # --- a seeds run on disk --------------------------------------------------------------------
@@ -312,9 +334,7 @@ def run_seeds(cfg: SeedsConfig, out, on_progress: Callable[[SeedsProgress], None
     k = len(cfg.targets)
     if starts is not None and len(starts) != k:
         raise ValueError(f"give one start team per target: {len(starts)} for {k} targets")
-    team_env = TeamEnv(cfg.train.scenario)
-    nets = TeamNetworks(team_env.spec, cfg.train.network, cfg.train.train_matmul_dtype)
-    trainer = make_seed_trainer(cfg, nets)
+    team_env, trainer = _seed_programs(_program_config(cfg))
     if snapshots and trainer.num_updates // (snapshots + 1) < 1:
         raise ValueError(f"{snapshots} snapshots need at least {snapshots + 1} updates per "
                          f"seed; train longer or take fewer")

@@ -19,7 +19,8 @@ import io
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -31,7 +32,7 @@ from qmix_rl.checkpoint import (
     CheckpointError, load_policy_checkpoint, load_state, read_state_info, save_policy,
     save_state,
 )
-from smax_runtime.devices import is_writer, to_mesh
+from smax_runtime.devices import is_writer, make_mesh, to_mesh
 from smax_runtime.fileio import atomic_write_bytes, atomic_write_csv
 from qmix_rl.config import PretrainConfig
 from smax_runtime.env import TeamEnv
@@ -40,7 +41,7 @@ from smax_runtime.memory import release_free_memory
 from smax_runtime.runloop import (
     ChunkSchedule, RateMeter, fallback_advice, load_for_resume, run_chunks, write_run_config,
 )
-from qmix_rl.train import compile_updates, make_pretrainer
+from qmix_rl.train import Pretrainer, compile_updates, make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
 CONFIG_FILE = "config.json"
@@ -131,15 +132,31 @@ def _check_same_config(state_path: Path, cfg: PretrainConfig, out: Path) -> None
             f"holds; was config.json edited? Start a new run instead")
 
 
+@lru_cache(maxsize=4)
+def _built(cfg: PretrainConfig, mesh: Mesh) -> tuple[TeamEnv, Pretrainer]:
+    """The env and the jitted pieces of a run of `cfg` on `mesh`. Runs whose configs differ
+    only in what the programs do not see (the seed, the test schedule) share them, so that
+    a process that runs again (a resume, a pipeline, a test suite) traces and compiles once."""
+    team_env = TeamEnv(cfg.scenario)
+    nets = TeamNetworks(team_env.spec, cfg.network, cfg.train_matmul_dtype)
+    return team_env, make_pretrainer(cfg, team_env, nets, mesh)
+
+
+def pretraining_programs(cfg: PretrainConfig, mesh: Optional[Mesh] = None
+                         ) -> tuple[TeamEnv, Pretrainer]:
+    """The env and jitted pieces of a run of `cfg` on `mesh` (default: every local device),
+    built once per process for every config that differs from `cfg` only in its seed or
+    test schedule."""
+    return _built(replace(cfg, seed=0, test_every=1.0), make_mesh() if mesh is None else mesh)
+
+
 class _Pretraining:
     """One pretraining process's state and files: the step, test, checkpoint and train
     state that the run loop (smax_runtime.runloop) calls at its chunks and boundaries."""
 
     def __init__(self, cfg: PretrainConfig, out: Path, mesh: Optional[Mesh]):
         self.cfg, self.out, self.writer = cfg, out, is_writer()
-        self.team_env = TeamEnv(cfg.scenario)
-        nets = TeamNetworks(self.team_env.spec, cfg.network, cfg.train_matmul_dtype)
-        self.trainer = make_pretrainer(cfg, self.team_env, nets, mesh)
+        self.team_env, self.trainer = pretraining_programs(cfg, mesh)
         self.k_init, self.k_test = jax.random.split(jax.random.PRNGKey(cfg.seed))
         self.template = jax.eval_shape(self.trainer.init, self.k_init)
         self.begin = time.perf_counter()

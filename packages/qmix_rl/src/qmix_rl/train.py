@@ -311,7 +311,18 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
     or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
     exists: the compiler's transient heap is then handed back to the OS before the replay
     buffer is allocated, instead of staying resident on top of it."""
-    placed = template if trainer.mesh.size == 1 else replicated_shapes(template, trainer.mesh)
-    compiled = trainer.run_updates.lower(placed, 1).compile()
-    release_free_memory()
-    return compiled
+    leaves, treedef = jax.tree.flatten(template)
+    signature = (trainer, treedef, tuple((x.shape, jnp.dtype(x.dtype), getattr(x, "weak_type", False))
+                                         for x in leaves))
+    # Kept per trainer and shapes, like jit's own cache, so that a process compiles once.
+    if signature not in _COMPILED_UPDATES:
+        if len(_COMPILED_UPDATES) >= 4:
+            _COMPILED_UPDATES.pop(next(iter(_COMPILED_UPDATES)))
+        placed = template if trainer.mesh.size == 1 else replicated_shapes(template,
+                                                                           trainer.mesh)
+        _COMPILED_UPDATES[signature] = trainer.run_updates.lower(placed, 1).compile()
+        release_free_memory()
+    return _COMPILED_UPDATES[signature]
+
+
+_COMPILED_UPDATES: dict = {}
