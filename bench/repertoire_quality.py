@@ -20,6 +20,13 @@ the default (3 PG + 2 Iso+LineDD offspring, builtin:2s3z):
     uv run python bench/repertoire_quality.py --budget-s 240 --seed-policy builtin:2s3z_seeds \
         --seed-policy builtin:2s3z
 
+`--compare` runs three approaches back to back, each in a process of its own at the same
+`--budget-s`, and prints their last counts side by side: the thesis' MAP-Elites from
+builtin:2s3z, the demo's search from the bundled seeds (the `demo` preset's [evolve] table:
+its seeds, offspring mix, scoring and confirming envs) and growth from builtin:2s3z:
+
+    uv run python bench/repertoire_quality.py --compare --budget-s 900
+
 `--grow` measures `qd grow` from the seed policies instead (its defaults, or
 `--seeds-per-round`, `--seed-steps`, `--iterations`, `--consolidate-from`), with `--budget-s` as its budget, and
 prints the same counts for the repertoire the run would have left had it stopped after each
@@ -88,7 +95,11 @@ def main() -> None:
     ap.add_argument("--seed-steps", type=float, default=GrowthConfig().seeds.train.total_steps)
     ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
     ap.add_argument("--consolidate-from", type=float, default=GrowthConfig().consolidate_from)
+    ap.add_argument("--compare", action="store_true",
+                    help="the thesis' MAP-Elites, the demo's search and growth at one budget")
     args = ap.parse_args()
+    if args.compare:
+        return compare(args)
     if args.grow:
         return measure_growth(args)
 
@@ -152,6 +163,54 @@ def main() -> None:
         print(f"{elapsed:.0f},{iteration},{coverage:.0f},{qd:.2f},{len(s.strong_cells)},"
               f"{len(s.columns)},{len(s.rows)},{len(s.tag_sets)}", flush=True)
         print(f"  {s.line()}; cells {list(s.strong_cells)}", flush=True)
+
+
+# The demo preset's [evolve] keys that this script takes as options of the same name.
+DEMO_KEYS = ("seed_policy", "num_envs", "confirm_envs", "batch_size", "pg_offspring",
+             "random_init")
+
+
+def demo_options() -> list[str]:
+    """The demo preset's search as options of this script, read from the preset file."""
+    import tomllib
+
+    from qd_cli.run_cmd import resolve_preset
+
+    evolve = tomllib.loads(resolve_preset("demo").read_text())["evolve"]
+    options = []
+    for key in DEMO_KEYS:
+        for value in evolve[key] if isinstance(evolve[key], list) else [evolve[key]]:
+            options += [f"--{key.replace('_', '-')}", str(value)]
+    return options
+
+
+def compare(args) -> None:
+    """Each approach in its own process, one after another, at the same budget; then the
+    last counts of each (the strong cells where the teams play)."""
+    import subprocess
+    import sys
+
+    common = ["--budget-s", str(args.budget_s), "--reeval-envs", str(args.reeval_envs),
+              "--seed", str(args.seed)]
+    approaches = {"thesis' MAP-Elites from builtin:2s3z": [],
+                  "the demo's search from the bundled seeds": demo_options(),
+                  "growth from builtin:2s3z": ["--grow"]}
+    results = {}
+    for name, options in approaches.items():
+        print(f"== {name}: {' '.join(options) or 'defaults'}", flush=True)
+        done = subprocess.run([sys.executable, __file__, *options, *common], text=True,
+                              capture_output=True)
+        print(done.stdout, end="", flush=True)
+        if done.returncode:
+            raise SystemExit(f"{name} failed:\n{done.stderr[-3000:]}")
+        lines = done.stdout.splitlines()
+        last = max(i for i, line in enumerate(lines) if line[:1].isdigit())
+        results[name] = (lines[last].split(","), lines[last + 1].strip())
+    print(f"\nat {args.budget_s:.0f} s each: approach | strong cells where the teams play | "
+          f"columns | rows | tag sets | coverage %")
+    for name, (row, line) in results.items():
+        print(f"{name} | {row[4]} | {row[5]} | {row[6]} | {row[7]} | {row[2]}")
+        print(f"  {line}")
 
 
 def measure_growth(args) -> None:

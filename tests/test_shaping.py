@@ -209,3 +209,20 @@ def test_runs_that_differ_only_in_targets_or_seed_share_their_programs():
         tiny_config(seed=3, test_every=0.25))
     assert pretraining_programs(tiny_config(num_envs=16)) is not pretraining_programs(
         tiny_config())
+
+
+def test_a_compiled_program_is_kept_per_owner_and_shapes_and_the_oldest_goes_first():
+    from smax_runtime.memory import CompiledPrograms
+
+    programs, compiled = CompiledPrograms(size=2), []
+
+    def compile_as(name):
+        return lambda: compiled.append(name) or name
+
+    small, large = {"w": np.zeros((2, 3), np.float32)}, {"w": np.zeros((4, 3), np.float32)}
+    assert programs.get("a", small, compile_as("a-small")) == "a-small"
+    assert programs.get("a", {"w": np.ones((2, 3), np.float32)}, compile_as("x")) == "a-small"
+    assert programs.get("a", large, compile_as("a-large")) == "a-large"  # other shapes
+    assert programs.get("b", small, compile_as("b-small")) == "b-small"  # another owner
+    assert programs.get("a", small, compile_as("a-small")) == "a-small"  # dropped, again
+    assert compiled == ["a-small", "a-large", "b-small", "a-small"]

@@ -294,7 +294,7 @@ class GrowthConfig:
             raise ValueError(f"budget_minutes must be >= 0 (0: none), got {self.budget_minutes}")
         if self.reach < 1:
             raise ValueError(f"reach must be >= 1 (1 aims at the cell centre), got {self.reach}")
-        if not 0 <= self.consolidate_from < self.strong_win_rate:
+        if self.consolidate_from and not 0 < self.consolidate_from < self.strong_win_rate:
             raise ValueError(f"consolidate_from is a win rate in [0, strong_win_rate) (0: off), "
                              f"got {self.consolidate_from}")
         if not 0 <= self.strong_win_rate <= 1:

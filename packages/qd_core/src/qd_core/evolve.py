@@ -25,7 +25,7 @@ from qd_core.grid import GRID_SHAPE, grid_centroids
 from qd_core.scoring import score_team, score_team_again, score_team_fitness
 from smax_runtime.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from smax_runtime.env import TeamEnv
-from smax_runtime.memory import release_free_memory
+from smax_runtime.memory import CompiledPrograms
 from qmix_rl.networks import TeamNetworks, TeamParams
 
 QD_OFFSET = 1.0  # QD score = sum over filled cells of (fitness + 1), as the thesis defines it
@@ -260,26 +260,19 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
                      jax.jit(confirm, out_shardings=everywhere))
 
 
-_COMPILED_CHUNKS: dict = {}
+_COMPILED_CHUNKS = CompiledPrograms()
 
 
 def compile_chunks(ev: Evolution, repertoire, emitter_state, key) -> Callable:
     """`ev.run_iterations` compiled for states shaped like the arguments (arrays or
     ShapeDtypeStructs). Compile it before the run state exists: the compiler's transient
     gigabyte is then freed before the replay buffer is allocated, instead of adding to it.
-    Kept per Evolution and shapes, like jit's own cache, so a process compiles once."""
-    leaves, treedef = jax.tree.flatten((repertoire, emitter_state, key))
-    signature = (ev, treedef, tuple((x.shape, jnp.dtype(x.dtype), getattr(x, "weak_type", False))
-                                    for x in leaves))
-    if signature not in _COMPILED_CHUNKS:
-        if len(_COMPILED_CHUNKS) >= 4:
-            _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
-        # Laid out as run_iterations returns them (replicated), so that chunk after chunk
-        # takes its own outputs without a copy.
-        placed = replicated_shapes((repertoire, emitter_state, key), ev.mesh)
-        _COMPILED_CHUNKS[signature] = ev.run_iterations.lower(*placed, 1, 0).compile()
-        release_free_memory()
-    return _COMPILED_CHUNKS[signature]
+    Kept per Evolution and shapes (smax_runtime.memory.CompiledPrograms)."""
+    state = (repertoire, emitter_state, key)
+    # Laid out as run_iterations returns them (replicated), so that chunk after chunk
+    # takes its own outputs without a copy.
+    return _COMPILED_CHUNKS.get(ev, state, lambda: ev.run_iterations.lower(
+        *replicated_shapes(state, ev.mesh), 1, 0).compile())
 
 
 def initial_population(nets: TeamNetworks, random_init: int, seeds: Sequence[TeamParams],

@@ -41,7 +41,7 @@ from qmix_rl.checkpoint import load_policy_checkpoint, save_policy
 from smax_runtime.devices import make_mesh
 from smax_runtime.env import TeamEnv
 from smax_runtime.fileio import atomic_write_csv, atomic_write_text
-from smax_runtime.memory import release_free_memory
+from smax_runtime.memory import CompiledPrograms, release_free_memory
 from smax_runtime.runloop import ChunkSchedule, RateMeter, run_chunks
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
@@ -242,13 +242,14 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     return SeedTrainer(init, init_each, run_updates, evaluate, train.num_updates)
 
 
-@lru_cache(maxsize=2)
+_COMPILED_SEED_UPDATES = CompiledPrograms(size=2)
+
+
 def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable:
-    """`run_updates` compiled before the replay buffers exist (see train.compile_updates);
-    kept per trainer and state shapes, so that a process compiles it once."""
-    compiled = trainer.run_updates.lower(template, 1).compile()
-    release_free_memory()
-    return compiled
+    """`run_updates` compiled before the replay buffers exist (see train.compile_updates),
+    once per trainer and state shapes."""
+    return _COMPILED_SEED_UPDATES.get(trainer, template,
+                                      lambda: trainer.run_updates.lower(template, 1).compile())
 
 
 def _program_config(cfg: SeedsConfig) -> SeedsConfig:

@@ -26,7 +26,7 @@ from qmix_rl.config import PretrainConfig
 from smax_runtime.devices import check_divides, make_mesh, replicated, replicated_shapes, split_along
 from smax_runtime.env import TeamEnv
 from qmix_rl.loss import agent_q_values, qmix_loss
-from smax_runtime.memory import release_free_memory
+from smax_runtime.memory import CompiledPrograms
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.packing import PackLevel, fits, pack_episodes
 from qmix_rl.replay import ReplayBuffer, Segment, add, init_buffer, sample
@@ -311,18 +311,9 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
     or ShapeDtypeStructs, e.g. `jax.eval_shape(trainer.init, key)`). Call it before the state
     exists: the compiler's transient heap is then handed back to the OS before the replay
     buffer is allocated, instead of staying resident on top of it."""
-    leaves, treedef = jax.tree.flatten(template)
-    signature = (trainer, treedef, tuple((x.shape, jnp.dtype(x.dtype), getattr(x, "weak_type", False))
-                                         for x in leaves))
-    # Kept per trainer and shapes, like jit's own cache, so that a process compiles once.
-    if signature not in _COMPILED_UPDATES:
-        if len(_COMPILED_UPDATES) >= 4:
-            _COMPILED_UPDATES.pop(next(iter(_COMPILED_UPDATES)))
-        placed = template if trainer.mesh.size == 1 else replicated_shapes(template,
-                                                                           trainer.mesh)
-        _COMPILED_UPDATES[signature] = trainer.run_updates.lower(placed, 1).compile()
-        release_free_memory()
-    return _COMPILED_UPDATES[signature]
+    placed = template if trainer.mesh.size == 1 else replicated_shapes(template, trainer.mesh)
+    return _COMPILED_UPDATES.get(trainer, template,
+                                 lambda: trainer.run_updates.lower(placed, 1).compile())
 
 
-_COMPILED_UPDATES: dict = {}
+_COMPILED_UPDATES = CompiledPrograms()

@@ -6,7 +6,8 @@
 - `devices`: the device mesh, sharding and multi-process helpers;
 - `precision`: the matmul dtype for training ("auto" resolves per device);
 - `fileio`: atomic, checksummed writes and reads of the files runs leave;
-- `memory`: returning freed heap to the OS around compilation;
+- `memory`: returning freed heap to the OS around compilation, and programs compiled ahead
+  of time kept once per process;
 - `runloop`: the resumable chunked loop that pretraining and MAP-Elites share.
 """
 
