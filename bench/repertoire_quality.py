@@ -191,10 +191,13 @@ def compare(args) -> None:
     import sys
 
     common = ["--budget-s", str(args.budget_s), "--reeval-envs", str(args.reeval_envs),
-              "--seed", str(args.seed)]
+              "--checkpoints", str(args.checkpoints), "--seed", str(args.seed)]
     approaches = {"thesis' MAP-Elites from builtin:2s3z": [],
                   "the demo's search from the bundled seeds": demo_options(),
-                  "growth from builtin:2s3z": ["--grow"]}
+                  "growth from builtin:2s3z": [
+                      "--grow", "--seeds-per-round", str(args.seeds_per_round), "--seed-steps",
+                      str(args.seed_steps), "--iterations", str(args.iterations),
+                      "--consolidate-from", str(args.consolidate_from)]}
     results = {}
     for name, options in approaches.items():
         print(f"== {name}: {' '.join(options) or 'defaults'}", flush=True)

@@ -112,7 +112,7 @@ def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_t
     alone = choose_targets(placed[1:], {}, 1, 0.8, 2, 1.5, consolidate_from=0.65)
     assert [(t.cell, t.aim) for t in alone] == [(77, "own cell")]
     with pytest.raises(ValueError, match="consolidate_from"):
-        GrowthConfig(consolidate_from=0.9).validate()
+        GrowthConfig(consolidate_from=1.5).validate()
 
 
 def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):

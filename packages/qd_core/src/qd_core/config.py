@@ -268,9 +268,10 @@ class GrowthConfig:
     # Teams kept along each seed's training (qd_core.shaping.run_seeds): a seed passes
     # through cells on its way to its target, and the strong teams it passed count too.
     path_snapshots: int = 4
-    # > 0: a cell whose own team wins at least this share of its placement battles (but is
-    # not strong) is a target too, reached by training that team toward its own cell
-    # (qd_core.growth.choose_targets); such targets alternate with the neighbour ones.
+    # > 0: a cell whose own team wins at least this share of its placement battles, but
+    # less than strong_win_rate, is a target too, reached by training that team toward its
+    # own cell (qd_core.growth.choose_targets); such targets alternate with the neighbour
+    # ones.
     consolidate_from: float = 0.0
     placement_envs: int = 128
     strong_win_rate: float = STRONG_WIN_RATE
@@ -294,9 +295,9 @@ class GrowthConfig:
             raise ValueError(f"budget_minutes must be >= 0 (0: none), got {self.budget_minutes}")
         if self.reach < 1:
             raise ValueError(f"reach must be >= 1 (1 aims at the cell centre), got {self.reach}")
-        if self.consolidate_from and not 0 < self.consolidate_from < self.strong_win_rate:
-            raise ValueError(f"consolidate_from is a win rate in [0, strong_win_rate) (0: off), "
-                             f"got {self.consolidate_from}")
+        if not 0 <= self.consolidate_from <= 1:
+            raise ValueError(f"consolidate_from is a win rate in [0, 1] (0: off), got "
+                             f"{self.consolidate_from}")
         if not 0 <= self.strong_win_rate <= 1:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
