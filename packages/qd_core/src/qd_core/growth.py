@@ -98,6 +98,13 @@ class PlacedTeam:
     ally_spread: float
 
 
+# A target is reached either from a strong neighbour, which the shaping moves a cell, or,
+# where a weaker team already plays there, by that team trained toward its own cell: it
+# need not move, only win more.
+AIM_NEIGHBOUR = "neighbour"
+AIM_OWN_CELL = "own cell"
+
+
 @dataclass(frozen=True)
 class Target:
     cell: int
@@ -105,14 +112,7 @@ class Target:
     movement_share: float  # the shaping targets
     ally_spread: float
     attempt: int  # 1 for a cell's first try
-    aim: str = "neighbour"  # AIM_NEIGHBOUR or AIM_OWN_CELL
-
-
-# A target is reached either from a strong neighbour, which the shaping moves a cell, or,
-# where a weaker team already plays there, by that team trained toward its own cell: it
-# need not move, only win more.
-AIM_NEIGHBOUR = "neighbour"
-AIM_OWN_CELL = "own cell"
+    aim: str = AIM_NEIGHBOUR  # or AIM_OWN_CELL
 
 
 def played_view(placed: Sequence[PlacedTeam]) -> dict[int, PlacedTeam]:
@@ -135,8 +135,14 @@ def neighbours(cell: int, grid_shape: tuple[int, int] = GRID_SHAPE) -> list[tupl
     return out
 
 
+def _strength(team: PlacedTeam) -> tuple:
+    """Sorts the stronger team first: the higher win rate, then fitness."""
+    return (-team.win_rate, -team.fitness)
+
+
 def _rank(team: PlacedTeam) -> tuple:
-    return (-team.win_rate, -team.fitness, team.team)
+    """`_strength`, ties to the lower team index."""
+    return (*_strength(team), team.team)
 
 
 def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count: int,
@@ -164,10 +170,10 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
             if n not in options or _rank(team) < _rank(options[n][1]):
                 options[n] = (diagonal, team)
     by_neighbour = [(cell, start, AIM_NEIGHBOUR) for cell, (_, start) in sorted(
-        options.items(), key=lambda kv: (attempts.get(kv[0], 0), kv[1][0], *_rank(kv[1][1])[:2],
-                                         kv[0]))]
+        options.items(), key=lambda kv: (attempts.get(kv[0], 0), kv[1][0],
+                                         *_strength(kv[1][1]), kv[0]))]
     by_own = [(cell, start, AIM_OWN_CELL) for cell, start in sorted(
-        own.items(), key=lambda kv: (attempts.get(kv[0], 0), *_rank(kv[1])[:2], kv[0]))]
+        own.items(), key=lambda kv: (attempts.get(kv[0], 0), *_strength(kv[1]), kv[0]))]
     chosen = [x for pair in zip(by_own, by_neighbour) for x in pair]
     shorter = min(len(by_own), len(by_neighbour))
     chosen += by_own[shorter:] + by_neighbour[shorter:]
