@@ -26,12 +26,11 @@ from qd_core.emitters import QmixPGEmitter, episode_segment_example
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import REPERTOIRE_FILE, load_repertoire
 from qd_core.run import read_run_config
-from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats, measured_rollout
 from smax_runtime.devices import make_mesh
 from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.replay import half_precision, init_buffer
-from qmix_rl.rollout import greedy_rollout
 
 DEFAULT_RATES = (5e-5, 5e-4, 3e-3, 1e-2)
 
@@ -73,7 +72,7 @@ def main() -> None:
 
     @jax.jit
     def play(teams):
-        stats = jax.vmap(lambda p: greedy_rollout(team_env, nets, p, play_key, a.envs).stats)(teams)
+        stats = jax.vmap(lambda p: measured_rollout(team_env, nets, p, play_key, a.envs).stats)(teams)
         return (jnp.mean(stats.won, axis=-1), fitness_from_stats(stats, team_env.spec.num_agents),
                 descriptors_from_stats(stats))
 

@@ -25,11 +25,10 @@ from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
 from qd_core.scoring import (
-    descriptors_from_stats, score_team, score_team_again, score_team_fitness,
+    descriptors_from_stats, measured_rollout, score_team, score_team_again, score_team_fitness,
 )
 from qmix_rl.loss import agent_q_values, qmix_loss
 from qmix_rl.replay import add, init_buffer, sample
-from qmix_rl.rollout import greedy_rollout
 
 CFG = EvolveConfig(
     num_envs=2, random_init=3, network=TINY_NET, chunk_iterations=2, checkpoint_every=2,
@@ -147,7 +146,7 @@ def test_aimed_pg_training_moves_a_tiny_teams_behaviour_toward_its_target(team_e
     improve = jax.jit(emitter.improve)
     parent = tiny_nets.init(jax.random.PRNGKey(4))
     behaviour = jax.jit(lambda p: descriptors_from_stats(
-        greedy_rollout(team_env, tiny_nets, p, jax.random.PRNGKey(9), 32).stats))
+        measured_rollout(team_env, tiny_nets, p, jax.random.PRNGKey(9), 32).stats))
 
     def aimed(movement, spread, weight, spread_weight):
         child = improve(parent, buffer, jax.random.PRNGKey(3),

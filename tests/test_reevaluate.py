@@ -12,11 +12,12 @@ from playstyle_eval.reevaluate import (
 )
 from playstyle_eval.tags import TAG_NAMES
 from qd_core.repertoire import load_repertoire
-from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from helpers.trace_descriptors import raw_values
+from qd_core.scoring import fitness_from_stats
 from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks
 from qd_core.grid import cell_index
-from qmix_rl.rollout import greedy_rollout
+from qmix_rl.rollout import Record, greedy_rollout
 
 ENVS = 32
 
@@ -35,10 +36,15 @@ def table(rep):
 def test_reevaluation_matches_an_independent_rollout(rep, table):
     team_env = TeamEnv(rep.spec.scenario)
     nets = TeamNetworks(rep.spec, rep.network)
-    # One compiled plain rollout, not the re-evaluation's code path.
-    plain_rollout = jax.jit(lambda p, k: greedy_rollout(team_env, nets, p, k, ENVS).stats)
+    # One compiled plain rollout, not the re-evaluation's code path; the descriptors from
+    # its unit trace by the numpy rewrite of their formulas.
+    plain_rollout = jax.jit(lambda p, k: greedy_rollout(team_env, nets, p, k, ENVS,
+                                                        Record(units=True)))
+    melee = np.asarray(team_env.env.unit_type_attack_ranges) < 3.0
     for i, cell in enumerate([32, 5, 77]):
-        plain = plain_rollout(rep.elite(cell), reevaluation_key(0))
+        result = plain_rollout(rep.elite(cell), reevaluation_key(0))
+        plain = result.stats
+        raw = raw_values(result.units, 5, melee)
         row = table.iloc[i]
         assert row["cell"] == cell
         assert row["win_rate"] == pytest.approx(float(np.mean(plain.won)))
@@ -47,9 +53,10 @@ def test_reevaluation_matches_an_independent_rollout(rep, table):
         assert row["fitness"] == pytest.approx(float(fitness_from_stats(plain, 5)), abs=1e-5)
         # The descriptors of the same episodes, and the cell they fall in; the stored ones
         # (the synthetic repertoire stores each cell's centre) are kept beside them.
-        played = np.asarray(descriptors_from_stats(plain))
+        played = np.array([raw["movement_share"] or 0.0,
+                           min((raw["ally_spread"] or 0.0) / 8.0, 1.0)])
         assert [row["movement_share"], row["ally_spread"]] == pytest.approx(played.tolist(),
-                                                                           abs=1e-6)
+                                                                           abs=1e-5)
         assert row["played_cell"] == int(cell_index(played))
         assert [row["stored_movement_share"], row["stored_ally_spread"]] == pytest.approx(
             rep.descriptor[cell].tolist())

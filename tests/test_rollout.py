@@ -2,14 +2,16 @@ import jax
 import numpy as np
 import pytest
 
-from qmix_rl.rollout import Record, greedy_rollout
+from qd_core.scoring import measured_rollout
+from qmix_rl.rollout import Record
 
 
 @pytest.fixture(scope="module")
 def recorded(team_env, tiny_nets):
     params = tiny_nets.init(jax.random.PRNGKey(0))
-    fn = jax.jit(lambda p, k: greedy_rollout(team_env, tiny_nets, p, k, 8,
-                                             Record(transitions=True, units=True)))
+    # The default descriptors' measures: (moves, moves + attacks), (spread, pair steps).
+    fn = jax.jit(lambda p, k: measured_rollout(team_env, tiny_nets, p, k, 8,
+                                               record=Record(transitions=True, units=True)))
     return fn(params, jax.random.PRNGKey(5))
 
 
@@ -46,5 +48,6 @@ def test_movement_and_attack_counts_match_actions(recorded, team_env):
     n = team_env.spec.num_agents
     acts = np.asarray(units.actions)
     counted = np.asarray(units.alive)[:, :, :n] & np.asarray(units.active)[:, :, None]
-    np.testing.assert_array_equal(((acts < 4) & counted).sum((0, 2)), stats.move_actions)
-    np.testing.assert_array_equal(((acts >= 5) & counted).sum((0, 2)), stats.attack_actions)
+    moves, acted = stats.measure_sums[0]
+    np.testing.assert_array_equal(((acts < 4) & counted).sum((0, 2)), moves)
+    np.testing.assert_array_equal(((acts != 4) & counted).sum((0, 2)), acted)

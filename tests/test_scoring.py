@@ -10,10 +10,14 @@ from qd_core.scoring import descriptors_from_stats, fitness_from_stats, score_te
 from qmix_rl.rollout import EpisodeStats
 
 
-def stats(**fields):
+def stats(moves=None, acted=None, spread_sum=None, spread_steps=None, **fields):
+    """Episode totals of E envs; the two descriptors' (numerator, denominator) sums are
+    (moves, moves + attacks) and (summed spread, steps with a pair)."""
     zeros = jnp.zeros(len(fields["episode_return"]))
-    base = dict(won=zeros.astype(bool), allies_alive=zeros, length=zeros, move_actions=zeros,
-                attack_actions=zeros, spread_sum=zeros, spread_steps=zeros)
+    as_sum = lambda x: zeros if x is None else jnp.asarray(x, jnp.float32)
+    base = dict(won=zeros.astype(bool), allies_alive=zeros, length=zeros,
+                measure_sums=((as_sum(moves), as_sum(acted)),
+                              (as_sum(spread_sum), as_sum(spread_steps))))
     base.update({k: jnp.asarray(v, jnp.float32) for k, v in fields.items()})
     return EpisodeStats(**base)
 
@@ -33,7 +37,7 @@ def test_perfect_team_has_fitness_three():
 def test_descriptors_pool_counts_and_spread_over_envs():
     s = stats(
         episode_return=[0.0, 0.0],
-        move_actions=[30, 10], attack_actions=[10, 50],  # 40 of 100
+        moves=[30, 10], acted=[40, 60],  # 40 of 100
         spread_sum=[40.0, 8.0], spread_steps=[10, 2],  # 48 / 12 = 4.0 -> 0.5
     )
     np.testing.assert_allclose(descriptors_from_stats(s), [0.4, 0.5], rtol=1e-6)

@@ -13,10 +13,10 @@ from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.config import QmixLossConfig
 from qd_core.config import SeedsConfig
-from qd_core.scoring import SPREAD_SCALE, descriptors_from_stats
+from qd_core.descriptors import SPREAD_SCALE
+from qd_core.scoring import descriptors_from_stats, measured_rollout
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, STOP_ACTION, Record, greedy_rollout,
-    mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, STOP_ACTION, Record, mean_pairwise_distance,
 )
 from qd_core.shaping import (
     ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
@@ -75,8 +75,8 @@ def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
     their spread."""
     n, units = team_env.num_agents, team_env.num_agents + team_env.spec.num_enemies
     params = tiny_nets.init(jax.random.PRNGKey(2))
-    result = greedy_rollout(team_env, tiny_nets, params, jax.random.PRNGKey(3), 8,
-                            Record(transitions=True, units=True))
+    result = measured_rollout(team_env, tiny_nets, params, jax.random.PRNGKey(3), 8,
+                              record=Record(transitions=True, units=True))
     tr, trace = result.transitions, result.units
     batch_major = lambda x: jnp.swapaxes(x, 0, 1)  # the replay layout (E, T, ...)
     actions, states = batch_major(tr.actions), batch_major(tr.state).astype(jnp.float16)

@@ -17,7 +17,9 @@ from qd_cli.common import (
     on_command_line, open_devices, parse_count, prepare_out_dir, process_id_option,
     progress_bar, user_errors,
 )
-from qd_core.config import STRONG_WIN_RATE, EmitterConfig, EvolveConfig
+from qd_core.config import (
+    DEFAULT_DESCRIPTOR_TEXT, STRONG_WIN_RATE, EmitterConfig, EvolveConfig,
+)
 from qmix_rl.config import NetworkConfig
 
 # Defaults live in the config dataclasses; the options only show them.
@@ -44,6 +46,10 @@ class EvolveOptions:
     confirm_envs = Annotated[int, typer.Option(
         help=("Fresh envs an offspring that would take a cell is scored on again before it is "
               "added, judged on the mean of both scores (0: never, as the thesis)."))]
+    descriptors = Annotated[str, typer.Option(
+        help=("The grid's two axes, name[:low:high] each, comma-separated (a range defaults "
+              "to the descriptor's own): movement_share, ally_spread, melee_depth, "
+              "front_lead, front_damage_share (docs/descriptors.md)."))]
     batch_size = Annotated[int, typer.Option(
         help="Offspring per iteration (PG + head + Iso+LineDD).")]
     pg_offspring = Annotated[int, typer.Option(
@@ -120,6 +126,7 @@ def evolve(
     rescore_every: EvolveOptions.rescore_every = _D.rescore_every,
     rescore_envs: EvolveOptions.rescore_envs = _D.rescore_envs,
     confirm_envs: EvolveOptions.confirm_envs = _D.confirm_envs,
+    descriptors: EvolveOptions.descriptors = DEFAULT_DESCRIPTOR_TEXT,
     batch_size: EvolveOptions.batch_size = _E.batch_size,
     pg_offspring: EvolveOptions.pg_offspring = _E.pg_offspring,
     pg_parents: EvolveOptions.pg_parents = _E.pg_parents,
@@ -153,7 +160,8 @@ def evolve(
     num_processes: Optional[int] = num_processes_option(),
     process_id: Optional[int] = process_id_option(),
 ) -> None:
-    """Fill a 10x10 grid of (movement share, ally spread) with strong QMIX teams.
+    """Fill a 10x10 grid of two behaviour descriptors (by default movement share and ally
+    spread) with strong QMIX teams.
 
     Writes metrics.csv, repertoire.safetensors, run_state.safetensors, heatmap.png and
     curves.png into --out.
@@ -183,6 +191,7 @@ def _plan(ctx: typer.Context, mesh):
     """The run's config, seed teams and references, and directory, from the options (a new
     run) or from the run's own config.json (--resume); CliError for anything wrong."""
     from qd_core.repertoire import RUN_STATE_FILE, RepertoireError
+    from qd_core.descriptors import UnknownDescriptorError
     from qd_core.run import read_run_config, seeds_and_network
     from qmix_rl.checkpoint import CheckpointError
     from smax_runtime.devices import DeviceError, check_divides
@@ -190,7 +199,8 @@ def _plan(ctx: typer.Context, mesh):
 
     o = ctx.params
     seeds = []
-    with user_errors(UnknownScenarioError, DeviceError, CheckpointError, RepertoireError):
+    with user_errors(UnknownScenarioError, UnknownDescriptorError, DeviceError, CheckpointError,
+                     RepertoireError):
         steps = parse_count(o["total_steps"], "--total-steps")
         if o["resume"] is not None:
             if given := flags_given(ctx, [n for n in ctx.params if n not in _FREE_ON_RESUME]):
@@ -233,14 +243,20 @@ def _new_config(o: dict, steps: int, network: NetworkConfig) -> EvolveConfig:
                              "buffer_episodes", "learning_rate", "iso_sigma", "line_sigma",
                              "pg_parents", "frontier_fitness", "pg_aim", "aim_weight",
                              "aim_spread_weight")})
+    from qd_core.descriptors import parse_descriptors
+
     return EvolveConfig(
         total_steps=steps, network=network, emitter=emitter,
+        descriptors=parse_descriptors(o["descriptors"]),
         **{k: o[k] for k in ("scenario", "num_envs", "random_init", "seed", "checkpoint_every",
                              "rescore_every", "rescore_envs", "confirm_envs",
                              "chunk_iterations")})
 
 
 def _banner(cfg: EvolveConfig, seed_refs, resume: bool, where: str, out: Path) -> str:
+    from qd_core.config import DEFAULT_DESCRIPTORS
+    from qd_core.descriptors import describe
+
     e = cfg.emitter
     return (
         f"{'resuming' if resume else 'evolving'} on [bold]{cfg.scenario}[/]: "
@@ -250,6 +266,8 @@ def _banner(cfg: EvolveConfig, seed_refs, resume: bool, where: str, out: Path) -
            if e.pg_parents == "frontier" else "")
         + (" aimed at weaker neighbouring cells" if e.pg_aim == "neighbours" else "")
         + f"), hidden {cfg.network.hidden_size}, "
+        + (f"grid over {describe(cfg.descriptors)}, "
+           if cfg.descriptors != DEFAULT_DESCRIPTORS else "")
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
            if cfg.rescore_every else "")
         + (f"entrants confirmed on {cfg.confirm_envs} more envs, " if cfg.confirm_envs else "")

@@ -75,18 +75,21 @@ def reevaluate(
 
 
 def print_table(table) -> None:
+    from playstyle_eval.reevaluate import table_descriptors, win_rate_text
+    from qd_core.descriptors import descriptor_label
+
+    names = table_descriptors(table)
     view = Table(title="Re-evaluated elites", header_style="bold")
-    for name in ("cell", "plays in", "movement, spread (stored)", "stored fit.", "fitness",
-                 "win rate (95% CI)", "return", "allies alive"):
+    for name in ("cell", "plays in", ", ".join(map(descriptor_label, names)) + " (stored)",
+                 "stored fit.", "fitness", "win rate (95% CI)", "return", "allies alive"):
         view.add_column(name, justify="right", no_wrap=True)
     view.add_column("tags (share of episodes)", min_width=30)
-    from playstyle_eval.reevaluate import win_rate_text
 
     for r in table.to_dict("records"):
         view.add_row(
             str(r["cell"]), str(r["played_cell"]),
-            f"{r['movement_share']:.2f}, {r['ally_spread']:.2f} "
-            f"({r['stored_movement_share']:.2f}, {r['stored_ally_spread']:.2f})",
+            ", ".join(f"{r[n]:.2f}" for n in names)
+            + " (" + ", ".join(f"{r['stored_' + n]:.2f}" for n in names) + ")",
             f"{r['stored_fitness']:.3f}", f"{r['fitness']:.3f}", win_rate_text(r),
             f"{r['mean_return']:.3f}", f"{r['mean_allies_alive']:.2f}", r["tags"] or "-",
         )

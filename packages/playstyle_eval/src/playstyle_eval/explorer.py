@@ -20,9 +20,10 @@ from typing import Optional
 
 import pandas as pd
 
-from playstyle_eval.reevaluate import win_rate_text
+from playstyle_eval.reevaluate import table_descriptors, win_rate_text
 from playstyle_eval.summary import played_repertoire
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
+from qd_core.descriptors import descriptor_label
 
 GRID_ROWS = GRID_COLS = 10
 
@@ -70,9 +71,8 @@ _SCRIPT = """
                esc(c.render_command) + '</code></p>') +
       `<p id="card-win">win rate <b>${esc(c.win_rate_text)}</b> of ${c.episodes} ` +
       `fresh battles; fitness ${c.fitness} (stored ${c.stored_fitness})</p>` +
-      `<p id="card-descriptors">movement share ${c.movement_share} (stored ` +
-      `${c.stored_movement_share}), ally spread ${c.ally_spread} (stored ` +
-      `${c.stored_ally_spread})</p>` +
+      `<p id="card-descriptors">` + c.descriptors.map(d =>
+        `${esc(d.label)} ${d.value} (stored ${d.stored})`).join(', ') + '</p>' +
       `<p>tags (share of battles in which the rule fired):</p><ul>${tags}</ul>`;
     if (c.lineage) html += `<p id="card-lineage">grew from ${esc(c.lineage)}</p>`;
     if (c.league) html += `<p id="card-league">in the league: beats ` +
@@ -185,7 +185,7 @@ def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
     """The page's JSON: one entry per cell where a team plays."""
     lineage = _lineage_by_cell(run_dir)
     league = _league_by_name(run_dir)
-    cells = []
+    cells, names = [], table_descriptors(table)
     for r in played_repertoire(table).to_dict("records"):
         cell = int(r["cell"])
         gif = gif_dir / f"cell_{cell}.gif"
@@ -197,10 +197,8 @@ def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
             cell=cell, played_cell=int(r["played_cell"]), win_rate=float(r["win_rate"]),
             win_rate_text=win_rate_text(r), episodes=int(r.get("episodes", 0) or 0),
             fitness=f"{r['fitness']:.3f}", stored_fitness=f"{r['stored_fitness']:.3f}",
-            movement_share=f"{r['movement_share']:.2f}",
-            stored_movement_share=f"{r['stored_movement_share']:.2f}",
-            ally_spread=f"{r['ally_spread']:.2f}",
-            stored_ally_spread=f"{r['stored_ally_spread']:.2f}",
+            descriptors=[dict(label=descriptor_label(n), value=f"{r[n]:.2f}",
+                              stored=f"{r['stored_' + n]:.2f}") for n in names],
             tag_shares=shares, tagged=[s["name"] for s in shares if s["tagged"]],
             gif=src, lineage=lineage.get(cell), league=league.get(f"cell {cell}"),
             render_command=f"qd render {run_dir} --cells {cell} --overwrite",
@@ -232,13 +230,14 @@ def explorer_html(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
                       for n in TAG_NAMES)
     # "</" cannot appear inside the script element; JSON escapes "/" harmlessly.
     blob = json.dumps(data).replace("</", "<\\/")
+    x_label, y_label = (descriptor_label(n) for n in table_descriptors(table))
     return (
         '<div class="filters">tag: <select id="tag-filter"><option value="">any</option>'
         f'{options}</select> minimum win rate: <input id="min-win" type="range" min="0" '
         'max="100" step="5" value="0"> <span id="min-win-text">0%</span></div>'
         '<div class="explorer"><div><div class="qdgrid">' + "".join(buttons) + "</div>"
-        "<p>x: movement share (columns), y: ally spread (rows, least at the bottom); each "
-        "filled cell shows the re-evaluated win rate of the team that plays there. Click a "
+        f"<p>x: {html.escape(x_label)} (columns), y: {html.escape(y_label)} (rows, least at "
+        "the bottom); each filled cell shows the re-evaluated win rate of the team that plays there. Click a "
         "cell.</p></div>"
         '<div id="card"><p>Click a cell.</p></div></div>'
         f'<script type="application/json" id="qd-data">{blob}</script>'
@@ -252,8 +251,9 @@ def explorer_script() -> str:
 def elites_table_html(table: pd.DataFrame, min_episode_share: float) -> str:
     """Every re-evaluated elite in one compact row, sortable by clicking a header; the
     filters above the grid apply to it too."""
-    head = ("cell", "plays in", "win rate (95% CI)", "fitness (stored)", "movement (stored)",
-            "spread (stored)", "episodes", "tags")
+    names = table_descriptors(table)
+    head = ("cell", "plays in", "win rate (95% CI)", "fitness (stored)",
+            *(f"{descriptor_label(n)} (stored)" for n in names), "episodes", "tags")
     out = ['<table class="elites"><thead><tr>',
            *(f'<th{" class=tags" if h == "tags" else ""}>{h}</th>' for h in head),
            "</tr></thead><tbody>"]
@@ -262,9 +262,7 @@ def elites_table_html(table: pd.DataFrame, min_episode_share: float) -> str:
             (r["cell"], r["cell"]), (r["played_cell"], r["played_cell"]),
             (win_rate_text(r), r["win_rate"]),
             (f"{r['fitness']:.3f} ({r['stored_fitness']:.3f})", r["fitness"]),
-            (f"{r['movement_share']:.2f} ({r['stored_movement_share']:.2f})",
-             r["movement_share"]),
-            (f"{r['ally_spread']:.2f} ({r['stored_ally_spread']:.2f})", r["ally_spread"]),
+            *((f"{r[n]:.2f} ({r['stored_' + n]:.2f})", r[n]) for n in names),
             (r.get("episodes", ""), r.get("episodes", 0)),
         )
         tags = str(r["tags"]) or "-"

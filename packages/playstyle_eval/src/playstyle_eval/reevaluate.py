@@ -26,18 +26,20 @@ from playstyle_eval.tags import (
 )
 from qd_core.repertoire import Repertoire, RepertoireError
 from qd_core.grid import cell_index
-from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats, measured_rollout
 from smax_runtime.fileio import atomic_write_csv
 from qmix_rl.config import NetworkConfig
 from smax_runtime.env import TeamEnv, TeamSpec
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.rollout import Record, greedy_rollout
+from qmix_rl.rollout import Record
 
 REEVALUATION_FILE = "reevaluation.csv"
-# What every reader relies on; `played_cell` and the stored descriptors came with counting
-# each elite where it plays, so older tables are refused with the command that remakes them.
-REQUIRED_COLUMNS = ("cell", "played_cell", "stored_movement_share", "stored_ally_spread",
-                    "movement_share", "ally_spread", "fitness", "win_rate", "tags")
+# What every reader relies on, besides each descriptor's `<name>` and `stored_<name>` columns
+# (named after the run's descriptors, `table_descriptors`); `played_cell` and the stored
+# descriptors came with counting each elite where it plays, so older tables are refused
+# with the command that remakes them.
+REQUIRED_COLUMNS = ("cell", "played_cell", "fitness", "stored_fitness", "win_rate", "tags")
 # Re-evaluation keys are folded away from the evolve stream so its envs are fresh.
 REEVALUATION_STREAM = 0x5EE
 
@@ -82,7 +84,8 @@ def reevaluation_key(seed: int) -> jax.Array:
 
 @lru_cache(maxsize=8)
 def make_reevaluator(spec: TeamSpec, network: NetworkConfig, num_envs: int, elite_batch: int,
-                     thresholds: TagThresholds):
+                     thresholds: TagThresholds,
+                     descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS):
     """A jitted fn(stacked params, key) -> (stats with (K, E) leaves, (K, tags, E) fired).
     Cached on the (hashable) sizes, so re-evaluating again in one process compiles once."""
     team_env = TeamEnv(spec.scenario)
@@ -91,7 +94,8 @@ def make_reevaluator(spec: TeamSpec, network: NetworkConfig, num_envs: int, elit
     n_allies = team_env.spec.num_agents
 
     def one(params: TeamParams, key):
-        result = greedy_rollout(team_env, nets, params, key, num_envs, Record(units=True))
+        result = measured_rollout(team_env, nets, params, key, num_envs, descriptors,
+                                  Record(units=True))
         return result.stats, tag_episodes(result.units, table, thresholds, n_allies)
 
     @jax.jit
@@ -119,13 +123,15 @@ def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = 
     re-evaluated descriptors (`played_cell`), win rate with its 95 % interval, and per tag
     the share of episodes in which it fired."""
     cfg.validate()
-    evaluate = make_reevaluator(rep.spec, rep.network, cfg.num_envs, cfg.elite_batch, thresholds)
+    specs = rep.descriptor_specs
+    evaluate = make_reevaluator(rep.spec, rep.network, cfg.num_envs, cfg.elite_batch, thresholds,
+                                specs)
     stacked = jax.tree.map(lambda x: jnp.asarray(x[np.asarray(cells)]), rep.genotypes)
     stats, fired = jax.device_get(evaluate(stacked, reevaluation_key(cfg.seed)))
     fitness = np.asarray(fitness_from_stats(stats, rep.spec.num_agents))
     rates = np.asarray(fired).mean(axis=-1)  # (K, tags)
     # Pooled over the re-evaluation episodes, as scoring pools over its own.
-    played = np.asarray(descriptors_from_stats(stats))  # (K, 2)
+    played = np.asarray(descriptors_from_stats(stats, specs))  # (K, 2)
     played_cells = np.asarray(cell_index(played))
     rows = []
     for i, cell in enumerate(cells):
@@ -134,10 +140,8 @@ def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = 
         row = {
             "cell": int(cell),
             "played_cell": int(played_cells[i]),
-            "stored_movement_share": float(rep.descriptor[cell, 0]),
-            "stored_ally_spread": float(rep.descriptor[cell, 1]),
-            "movement_share": float(played[i, 0]),
-            "ally_spread": float(played[i, 1]),
+            **{f"stored_{s.name}": float(rep.descriptor[cell, j]) for j, s in enumerate(specs)},
+            **{s.name: float(played[i, j]) for j, s in enumerate(specs)},
             "stored_fitness": float(rep.fitness[cell]),
             "fitness": float(fitness[i]),
             "win_rate": wins / cfg.num_envs,
@@ -164,6 +168,13 @@ def win_rate_text(row) -> str:
             f"{100 * row['win_rate_high']:.1f})")
 
 
+def table_descriptors(table: pd.DataFrame) -> list[str]:
+    """The names of a re-evaluation table's two descriptors, in the grid's order (each has a
+    `<name>` column, measured on the re-evaluation's battles, and `stored_<name>`)."""
+    return [c[len("stored_"):] for c in table.columns
+            if c.startswith("stored_") and c != "stored_fitness"]
+
+
 def read_reevaluation(path: Path) -> pd.DataFrame:
     """The CSV `reevaluate` wrote, with empty tag lists as empty strings."""
     try:
@@ -172,6 +183,10 @@ def read_reevaluation(path: Path) -> pd.DataFrame:
         raise RepertoireError(f"{str(path)!r} is not a readable re-evaluation table: {e}; "
                               f"re-create it with `qd reevaluate --overwrite`") from None
     missing = set(REQUIRED_COLUMNS) - set(table.columns)
+    names = table_descriptors(table)
+    if len(names) != 2:
+        missing.add("the stored_<descriptor> columns of two descriptors")
+    missing |= set(names) - set(table.columns)
     if missing:
         raise RepertoireError(f"{str(path)!r} is not a re-evaluation table of this version "
                               f"(missing {', '.join(sorted(missing))}); re-create it with "

@@ -27,6 +27,8 @@ from playstyle_eval.render import GIFS_META_FILE
 from playstyle_eval.styles import NAMED_STYLES, style_teams
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
 from playstyle_eval.tags import TAG_LABELS, TagThresholds
+from qd_core.config import descriptor_specs
+from qd_core.descriptors import descriptor_label
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
 from smax_runtime.fileio import atomic_write_text
 
@@ -261,6 +263,7 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
         config = json.loads((run_dir / "config.json").read_text())
     evolve = config.get("evolve", {})
     seeds = config.get("seed_policies", [])
+    axes = [descriptor_label(s.name) for s in descriptor_specs(evolve.get("descriptors"))]
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>QD run {html.escape(run_dir.name)}"
         f"</title><style>{_STYLE}</style></head><body>",
@@ -275,7 +278,8 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
         "<h2>Explore: click a cell to see its team</h2>",
         _explorer(run_dir, gif_dir, page_dir),
         "<h2>Fitness over the grid</h2>",
-        "<p>x: movement share, y: ally spread; cell index = column + 10 x row.</p>",
+        f"<p>x: {html.escape(axes[0])}, y: {html.escape(axes[1])}; cell index = column + 10 x "
+        "row.</p>",
         _image(run_dir / "heatmap.png", "heat map") if (run_dir / "heatmap.png").is_file()
         else _missing("heat map", f"qd evolve --out {run_dir}"),
         "<h2>Coverage, max fitness and QD score</h2>",

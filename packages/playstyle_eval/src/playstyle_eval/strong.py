@@ -23,12 +23,17 @@ from qd_core.repertoire import RepertoireError, elite_checkpoint, load_repertoir
 from qmix_rl.checkpoint import save_policy
 from smax_runtime.fileio import atomic_write_csv
 
-from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation
+from playstyle_eval.reevaluate import REEVALUATION_FILE, read_reevaluation, table_descriptors
 from playstyle_eval.summary import played_repertoire
 
 TEAMS_FILE = "teams.csv"
+# With the run's two descriptor columns after win_rate_high (`team_columns`).
 TEAM_COLUMNS = ("seed", "file", "cell", "played_cell", "win_rate", "win_rate_low",
-                "win_rate_high", "movement_share", "ally_spread", "episodes", "tags")
+                "win_rate_high", "episodes", "tags")
+
+
+def team_columns(descriptor_names) -> tuple[str, ...]:
+    return (*TEAM_COLUMNS[:7], *descriptor_names, *TEAM_COLUMNS[7:])
 
 
 def strong_teams(table: pd.DataFrame, min_win_rate: float = STRONG_WIN_RATE) -> pd.DataFrame:
@@ -51,7 +56,8 @@ def export_strong_teams(run_dir: Path, out: Path,
         raise RepertoireError(f"{run_dir} has no {REEVALUATION_FILE}; run `qd reevaluate "
                               f"{run_dir} --all-cells` first")
     table = read_reevaluation(path)
-    missing = {*TEAM_COLUMNS[2:], "stored_fitness"} - set(table.columns)
+    columns = team_columns(table_descriptors(table))
+    missing = {*columns[2:], "stored_fitness"} - set(table.columns)
     if missing:
         raise RepertoireError(f"{path} lacks {', '.join(sorted(missing))}; re-create it with "
                               f"`qd reevaluate {run_dir} --all-cells --overwrite`")
@@ -75,9 +81,9 @@ def export_strong_teams(run_dir: Path, out: Path,
         extra = {**ck.extra, "played_cell": int(r["played_cell"]),
                  "win_rate": float(r["win_rate"]), "episodes": int(r["episodes"])}
         save_policy(partial / name, ck.params, ck.spec, ck.network, ck.config, extra)
-        rows.append(dict(seed=i, file=name, **{c: r[c] for c in TEAM_COLUMNS[2:]}))
-    atomic_write_csv(partial / TEAMS_FILE, TEAM_COLUMNS, rows)
+        rows.append(dict(seed=i, file=name, **{c: r[c] for c in columns[2:]}))
+    atomic_write_csv(partial / TEAMS_FILE, columns, rows)
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     os.replace(partial, out)
-    return pd.DataFrame(rows, columns=list(TEAM_COLUMNS))
+    return pd.DataFrame(rows, columns=list(columns))

@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from playstyle_eval.reevaluate import table_descriptors
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
 from qd_core.config import STRONG_WIN_RATE
+from qd_core.descriptors import descriptor_label
 from qd_core.grid import GRID_SHAPE
 
 NO_TAGS = "(no tag)"
@@ -30,11 +32,12 @@ WIN_RATE_HEATMAP_FILE = "winrate_heatmap.png"
 class RepertoireSummary:
     evaluated: int  # re-evaluated elites
     strong_cells: tuple[int, ...]  # cells where a strong team plays
-    columns: tuple[int, ...]  # movement-share columns the strong cells span
-    rows: tuple[int, ...]  # ally-spread rows the strong cells span
+    columns: tuple[int, ...]  # first-descriptor columns the strong cells span
+    rows: tuple[int, ...]  # second-descriptor rows the strong cells span
     tag_sets: tuple[tuple[str, ...], ...]  # distinct tag sets of the strong cells' teams
     stored_strong_cells: tuple[int, ...] = ()  # strong elites by their stored cell
     strong_win_rate: float = STRONG_WIN_RATE
+    axes: tuple[str, str] = ("movement-share", "spread")  # what columns and rows measure
 
     def line(self) -> str:
         """One line for the CLI and the report."""
@@ -42,8 +45,8 @@ class RepertoireSummary:
         return (f"{len(self.strong_cells)} strong cells (win rate >= "
                 f"{100 * self.strong_win_rate:.0f}%, each team in the cell where it plays; "
                 f"{len(self.stored_strong_cells)} by stored cell) of {self.evaluated} "
-                f"re-evaluated, spanning {len(self.columns)} movement-share columns and "
-                f"{len(self.rows)} spread rows, with {len(self.tag_sets)} distinct tag sets: "
+                f"re-evaluated, spanning {len(self.columns)} {self.axes[0]} columns and "
+                f"{len(self.rows)} {self.axes[1]} rows, with {len(self.tag_sets)} distinct tag sets: "
                 f"{styles}")
 
 
@@ -82,16 +85,31 @@ def summarize_repertoire(table: pd.DataFrame, min_episode_share: float = 0.5,
         tag_sets=tuple(sorted({tag_set(r, min_episode_share) for r in strong_rows})),
         stored_strong_cells=tuple(stored),
         strong_win_rate=strong_win_rate,
+        axes=summary_axes(table_descriptors(table)),
     )
+
+
+def summary_axes(names) -> tuple[str, str]:
+    """How the summary line names the grid's columns and rows (the thesis' two for a table
+    that names no descriptors)."""
+    if len(names) != 2:
+        names = ["movement_share", "ally_spread"]
+    short = {"movement_share": "movement-share", "ally_spread": "spread"}
+    x, y = (short.get(n, descriptor_label(n).replace(" ", "-")) for n in names)
+    return x, y
 
 
 def win_rate_heatmap_png(table: pd.DataFrame, title: str) -> bytes:
     """The re-evaluated win rate per cell where the teams play (`played_repertoire`) as a
     PNG; cells where no re-evaluated team plays stay grey."""
-    from qd_core.plots import figure_png, grid_figure
+    from qd_core.plots import THESIS_AXES, figure_png, grid_figure
 
     values = np.full(GRID_SHAPE[0] * GRID_SHAPE[1], np.nan)
     for r in played_repertoire(table).to_dict("records"):
         values[int(r["played_cell"])] = 100 * float(r["win_rate"])
+    names = table_descriptors(table)
+    axes = THESIS_AXES if len(names) != 2 or names == ["movement_share", "ally_spread"] else tuple(
+        descriptor_label(n) for n in names)
     return figure_png(grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
-                                  colorbar_label="re-evaluated win rate (%)", dark_below=70.0))
+                                  colorbar_label="re-evaluated win rate (%)", dark_below=70.0,
+                                  axes=axes))

@@ -14,6 +14,34 @@ from qmix_rl.config import NetworkConfig, PretrainConfig, QmixLossConfig, check_
 DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
 
+@dataclass(frozen=True)
+class DescriptorSpec:
+    """One axis of the grid: a descriptor of qd_core.descriptors by name, and the range of
+    its raw value that the axis' 10 bins cover (mapped to [0, 1], clipped)."""
+
+    name: str
+    low: float
+    high: float
+
+    def __post_init__(self):  # JSON gives ints for whole numbers
+        object.__setattr__(self, "low", float(self.low))
+        object.__setattr__(self, "high", float(self.high))
+
+
+# The thesis' grid: movement share over [0, 1], ally spread over [0, 8] map units.
+DEFAULT_DESCRIPTORS: tuple[DescriptorSpec, ...] = (
+    DescriptorSpec("movement_share", 0.0, 1.0), DescriptorSpec("ally_spread", 0.0, 8.0))
+DEFAULT_DESCRIPTOR_TEXT = "movement_share,ally_spread"
+
+
+def descriptor_specs(raw) -> tuple[DescriptorSpec, ...]:
+    """DescriptorSpecs from a config's JSON (a list of {name, low, high}); a run recorded
+    before descriptors could be chosen used the thesis' two."""
+    if raw is None:
+        return DEFAULT_DESCRIPTORS
+    return tuple(s if isinstance(s, DescriptorSpec) else DescriptorSpec(**s) for s in raw)
+
+
 # A team that wins at least this share of its fresh battles is strong: the bar of every
 # count of strong cells (re-evaluation, growth's placement, --strong selections).
 STRONG_WIN_RATE = 0.8
@@ -141,12 +169,17 @@ class EvolveConfig:
     # mean of both scores, so that one lucky few-battle score does not displace a stronger
     # team: most offspring fail to enter and cost nothing more. 0 never confirms (the thesis).
     confirm_envs: int = 0
+    # The grid's two axes (qd_core.descriptors); fitness is eq 3.2 whatever they are.
+    descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
     seed: int = 0
     checkpoint_every: int = 100  # iterations between saves of the full run state
     chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     emitter: EmitterConfig = field(default_factory=EmitterConfig)
     loss: QmixLossConfig = field(default_factory=QmixLossConfig)
+
+    def __post_init__(self):  # JSON gives lists of dicts
+        object.__setattr__(self, "descriptors", descriptor_specs(self.descriptors))
 
     def env_steps_per_iteration(self, max_steps: int) -> int:
         # The thesis counts every scoring env as a full episode of max_steps steps.
@@ -157,10 +190,15 @@ class EvolveConfig:
 
     def validate(self, max_steps: int = 100) -> None:
         """Raise ValueError naming the bad setting and what would be valid."""
+        from qd_core.descriptors import check_descriptors
         from smax_runtime.env import check_scenario
 
         check_scenario(self.scenario)
+        check_descriptors(self.descriptors)
         e = self.emitter
+        if e.pg_aim == "neighbours" and self.descriptors != DEFAULT_DESCRIPTORS:
+            raise ValueError("pg_aim neighbours shapes toward movement share and ally spread "
+                             "only; use it with the default descriptors")
         for name, value in (("num_envs", self.num_envs), ("checkpoint_every", self.checkpoint_every),
                             ("chunk_iterations", self.chunk_iterations),
                             ("batch_size", e.batch_size), ("gradient_steps", e.gradient_steps),
@@ -302,6 +340,9 @@ class GrowthConfig:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
         self.seeds.train.validate()
+        if self.evolve.descriptors != DEFAULT_DESCRIPTORS:
+            raise ValueError("growth shapes its seeds toward movement share and ally spread; "
+                             "grow with the default descriptors")
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
             raise ValueError("the shaping weights must be positive")
 

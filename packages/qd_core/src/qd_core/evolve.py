@@ -212,11 +212,12 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     nets = TeamNetworks(team_env.spec, cfg.network, cfg.emitter.train_matmul_dtype)
 
     score_offspring = _each_genotype(
-        lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs), mesh)
+        lambda p, k: score_team(team_env, nets, p, k, cfg.num_envs, cfg.descriptors), mesh)
     score_elites_again = _each_genotype(
         lambda p, k: score_team_fitness(team_env, nets, p, k, cfg.rescore_envs), mesh)
     score_entrants_again = _each_genotype(
-        lambda p, k: score_team_again(team_env, nets, p, k, cfg.confirm_envs), mesh)
+        lambda p, k: score_team_again(team_env, nets, p, k, cfg.confirm_envs, cfg.descriptors),
+        mesh)
 
     def scoring_function(genotypes: TeamParams, key):
         n = jax.tree.leaves(genotypes)[0].shape[0]

@@ -56,14 +56,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qd_core.config import GrowthConfig
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, GrowthConfig
 from qd_core.grid import GRID_SHAPE, cell_index, grid_centroids
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, Repertoire, RepertoireError, load_repertoire,
     read_run_state_info,
 )
 from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
-from qd_core.scoring import descriptors_from_stats, fitness_from_stats
+from qd_core.scoring import descriptors_from_stats, fitness_from_stats, measured_rollout
 from qmix_rl.config import NetworkConfig
 from smax_runtime.env import TeamEnv
 from qmix_rl.checkpoint import params_to_tensors, tensors_to_params
@@ -72,7 +72,6 @@ from smax_runtime.fileio import (
     save_safetensors,
 )
 from qmix_rl.networks import TeamNetworks, TeamParams
-from qmix_rl.rollout import greedy_rollout
 
 GROW_STATE_FILE = "grow_state.json"
 LINEAGE_FILE = "lineage.csv"
@@ -190,14 +189,15 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
 # --- the compiled placement ---------------------------------------------------------------
 
 @lru_cache(maxsize=4)
-def _placement_fn(scenario: str, network: NetworkConfig, num_envs: int):
+def _placement_fn(scenario: str, network: NetworkConfig, num_envs: int,
+                  descriptors: tuple[DescriptorSpec, ...]):
     team_env = TeamEnv(scenario)
     nets = TeamNetworks(team_env.spec, network)
 
     def one(params, key):
-        stats = greedy_rollout(team_env, nets, params, key, num_envs).stats
+        stats = measured_rollout(team_env, nets, params, key, num_envs, descriptors).stats
         return (jnp.mean(stats.won), fitness_from_stats(stats, team_env.spec.num_agents),
-                descriptors_from_stats(stats))
+                descriptors_from_stats(stats, descriptors))
 
     # Every team plays the same keys, so their differences are the policies'.
     return jax.jit(lambda stacked, key: jax.lax.map(lambda p: one(p, key), stacked))
@@ -209,14 +209,17 @@ def placement_key(seed: int, r: int) -> jax.Array:
 
 
 def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequence[int],
-                scenario: str, network: NetworkConfig, num_envs: int, key) -> list[PlacedTeam]:
+                scenario: str, network: NetworkConfig, num_envs: int, key,
+                descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
+                ) -> list[PlacedTeam]:
     """Play every team on the same `num_envs` fresh envs; padded to a multiple of 8 teams so
     that rounds of nearby sizes share one compiled program."""
     n = len(teams)
     padded = list(teams) + [teams[0]] * (-n % 8)
     stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
                            *padded)
-    won, fitness, desc = jax.device_get(_placement_fn(scenario, network, num_envs)(stacked, key))
+    won, fitness, desc = jax.device_get(
+        _placement_fn(scenario, network, num_envs, tuple(descriptors))(stacked, key))
     cells = np.asarray(cell_index(jnp.asarray(desc[:n])))
     return [PlacedTeam(i, labels[i], int(stored[i]), int(cells[i]), float(won[i]),
                        float(fitness[i]), float(desc[i, 0]), float(desc[i, 1]))
@@ -583,7 +586,7 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
     would place them on), each in the cell where it plays with the fitness and descriptors
     of those battles, the stronger of two kept, so that no team the last round's search
     displaced from its stored cell is lost."""
-    from qd_core.plots import plot_heatmap
+    from qd_core.plots import grid_axes, plot_heatmap
     from qd_core.repertoire import save_repertoire
 
     teams, team_labels, stored = _round_teams(out, last + 1, initial, labels)
@@ -595,7 +598,8 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
                     _Cells(rep.genotypes, rep.fitness, rep.descriptor, rep.centroid),
                     rep.spec, rep.network, rep.config)
     plot_heatmap(out / "heatmap.png", rep.fitness,
-                 f"growth, {last + 1} rounds: each team in the cell where it plays")
+                 f"growth, {last + 1} rounds: each team in the cell where it plays",
+                 grid_axes(cfg.evolve.descriptors))
 
 
 def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],

@@ -33,11 +33,17 @@ def _save(fig, path: Path) -> None:
     atomic_write_bytes(path, figure_png(fig))
 
 
+# The thesis' axes (qd_core.config.DEFAULT_DESCRIPTORS).
+THESIS_AXES = ("movement share (movement / (movement + attack) actions)",
+               "ally spread (mean pairwise distance / 8)")
+
+
 def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_format: str,
-                colorbar_label: str, dark_below: float):
-    """A figure of one value per cell (row = ally spread, col = movement share, cell 0
-    bottom-left); every cell shows its index, cells with a finite value also the value.
-    NaN or -inf cells are grey. Labels on cells darker than `dark_below` are white."""
+                colorbar_label: str, dark_below: float, axes: tuple[str, str] = THESIS_AXES):
+    """A figure of one value per cell (row = the second descriptor, col = the first, cell 0
+    bottom-left, `axes` their titles); every cell shows its index, cells with a finite value
+    also the value. NaN or -inf cells are grey. Labels on cells darker than `dark_below` are
+    white."""
     plt = pyplot()
     rows, cols = GRID_SHAPE
     grid = np.asarray(values, float).reshape(rows, cols)  # index = col + cols * row
@@ -58,18 +64,30 @@ def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_
     ax.set_xticks(np.linspace(0, 1, cols + 1))
     ax.set_yticks(np.linspace(0, 1, rows + 1))
     ax.tick_params(labelsize=7)
-    ax.set_xlabel("movement share (movement / (movement + attack) actions)")
-    ax.set_ylabel("ally spread (mean pairwise distance / 8)")
+    ax.set_xlabel(axes[0])
+    ax.set_ylabel(axes[1])
     ax.set_title(title)
     fig.colorbar(image, ax=ax, label=colorbar_label)
     fig.tight_layout()
     return fig
 
 
-def plot_heatmap(path: Path, fitness: np.ndarray, title: str) -> None:
+def plot_heatmap(path: Path, fitness: np.ndarray, title: str,
+                 axes: tuple[str, str] = THESIS_AXES) -> None:
     """Fitness per cell; empty cells (-inf) in grey."""
     _save(grid_figure(fitness, title, vmin=0.0, vmax=3.0, value_format="{:.2f}",
-                      colorbar_label="fitness (max 3)", dark_below=1.8), path)
+                      colorbar_label="fitness (max 3)", dark_below=1.8, axes=axes), path)
+
+
+def grid_axes(specs) -> tuple[str, str]:
+    """The axis titles of a grid over `specs` (qd_core.config.DescriptorSpec)."""
+    from qd_core.config import DEFAULT_DESCRIPTORS
+    from qd_core.descriptors import axis_title
+
+    if tuple(specs) == DEFAULT_DESCRIPTORS:
+        return THESIS_AXES
+    x, y = (axis_title(s.name, s.low, s.high) for s in specs)
+    return x, y
 
 
 def plot_curves(path: Path, rows: list[dict], title: str) -> None:

@@ -4,7 +4,8 @@
   genotype/agent/...  genotype/mixer/...   each team's parameters, leading axis = cell
   fitness (C,)        eq 3.2 of the stored elite (with re-scoring, the env-weighted mean
                       of its scores); -inf for an empty cell
-  descriptor (C, 2)   movement share, ally spread of the stored elite
+  descriptor (C, 2)   the stored elite's two descriptors (config's evolve.descriptors;
+                      movement share and ally spread unless the run chose others)
   centroid (C, 2)     the cell's centre; cell index = col + 10 * row
 metadata: format, format_version, package_version, scenario, spec, network, config (JSON),
 sha256 (the checksum, see smax_runtime.fileio).
@@ -26,6 +27,7 @@ import jax
 import numpy as np
 
 from qd_core import __version__
+from qd_core.config import DescriptorSpec, descriptor_specs
 from qmix_rl.checkpoint import (
     CheckpointError, PolicyCheckpoint, check_format, load_state, params_to_tensors,
     read_state_info, save_policy, save_state, tensors_to_params,
@@ -73,6 +75,11 @@ class Repertoire:
     config: dict
     package_version: str
     path: Optional[Path] = None
+
+    @property
+    def descriptor_specs(self) -> tuple[DescriptorSpec, ...]:
+        """The grid's two descriptors, as the run that made this repertoire chose them."""
+        return descriptor_specs((self.config.get("evolve") or {}).get("descriptors"))
 
     @property
     def filled(self) -> np.ndarray:

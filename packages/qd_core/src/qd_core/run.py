@@ -28,7 +28,7 @@ from jax.sharding import Mesh
 
 from qd_core.config import EvolveConfig
 from qd_core.evolve import METRIC_NAMES, compile_chunks, initial_population, make_evolution
-from qd_core.plots import plot_curves, plot_heatmap
+from qd_core.plots import grid_axes, plot_curves, plot_heatmap
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_repertoire, load_run_state,
     read_run_state_info, save_repertoire, save_run_state,
@@ -196,7 +196,8 @@ class _Evolution:
             return
         title = f"MAP-Elites on {self.cfg.scenario}"
         plot_heatmap(self.out / "heatmap.png", np.asarray(self.repertoire.fitnesses),
-                     f"{title}: fitness of the elites, iteration {self.iteration}")
+                     f"{title}: fitness of the elites, iteration {self.iteration}",
+                     grid_axes(self.cfg.descriptors))
         plot_curves(self.out / "curves.png", self.rows, title)
 
     def at_checkpoint(self, done: int) -> None:

@@ -2,16 +2,15 @@
 
 fitness (thesis eq 3.2) = mean(R) - var(R) + allies alive at the end / (allies x envs),
 R the unscaled episode returns over the E envs; at most 3.0.
-movement share (eq 3.3-3.4) = movement / (movement + attack) actions of alive allies,
-"stop" counting as neither; ally spread (eq 3.5) = mean over steps of the mean pairwise
-distance between alive allies, divided by 8 (a quarter of the map) and clipped to [0, 1].
-Both descriptors are pooled over all E episodes of a genotype. The rollout accumulates the
-counts and sums in its scan carry, so scoring never stores per-step unit states.
+The descriptors are the run's two (qd_core.descriptors; by default the thesis' movement
+share, eq 3.3-3.4, and ally spread, eq 3.5), pooled over all E episodes of a genotype. The
+rollout accumulates their sums in its scan carry, so scoring never stores per-step unit
+states.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -20,15 +19,16 @@ from smax_runtime.env import TeamEnv
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.rollout import EpisodeStats, Record, Transitions, greedy_rollout
 
-SPREAD_SCALE = 8.0  # ally spread is the mean pairwise distance over a quarter of the map
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec
+from qd_core.descriptors import descriptors_from_sums, episode_measures
 
-__all__ = ["SPREAD_SCALE", "Scores", "fitness_from_stats", "descriptors_from_stats", "score_team",
-           "score_team_again", "score_team_fitness"]
+__all__ = ["Scores", "fitness_from_stats", "descriptors_from_stats", "score_team",
+           "measured_rollout", "score_team_again", "score_team_fitness", "team_measure"]
 
 
 class Scores(NamedTuple):
     fitness: jax.Array  # (...,)
-    descriptors: jax.Array  # (..., 2): movement share, ally spread
+    descriptors: jax.Array  # (..., 2): the run's two descriptors
 
 
 def fitness_from_stats(stats: EpisodeStats, num_allies: int) -> jax.Array:
@@ -38,41 +38,51 @@ def fitness_from_stats(stats: EpisodeStats, num_allies: int) -> jax.Array:
     return jnp.mean(returns, axis=-1) - jnp.var(returns, axis=-1) + survivors
 
 
-def descriptors_from_stats(stats: EpisodeStats) -> jax.Array:
-    """(movement share, ally spread) pooled over the env axis (last axis): the QD
-    descriptors (thesis eq 3.3-3.5)."""
-    moves = jnp.sum(stats.move_actions, axis=-1)
-    acted = moves + jnp.sum(stats.attack_actions, axis=-1)
-    # A team that only ever stops has no movement share to speak of; 0 places it with
-    # the teams that never move.
-    movement_share = jnp.where(acted > 0, moves / jnp.maximum(acted, 1.0), 0.0)
-    steps = jnp.sum(stats.spread_steps, axis=-1)
-    spread = jnp.sum(stats.spread_sum, axis=-1) / jnp.maximum(steps, 1.0)
-    ally_spread = jnp.clip(spread / SPREAD_SCALE, 0.0, 1.0)
-    return jnp.stack([movement_share, ally_spread], axis=-1)
+def descriptors_from_stats(stats: EpisodeStats,
+                           descriptors: Sequence[DescriptorSpec] = DEFAULT_DESCRIPTORS
+                           ) -> jax.Array:
+    """The QD descriptors pooled over the env axis (last axis), from a rollout that measured
+    `descriptors` (`team_measure`)."""
+    return descriptors_from_sums(stats.measure_sums, descriptors)
+
+
+def team_measure(team_env: TeamEnv, descriptors: Sequence[DescriptorSpec] = DEFAULT_DESCRIPTORS):
+    """The rollout's `measure` for `descriptors` on `team_env`'s scenario."""
+    return episode_measures(descriptors, team_env.env, team_env.spec.num_agents)
+
+
+def measured_rollout(team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array,
+                     num_envs: int, descriptors: Sequence[DescriptorSpec] = DEFAULT_DESCRIPTORS,
+                     record: Record = Record()):
+    """`greedy_rollout` that also measures `descriptors` (for `descriptors_from_stats`)."""
+    return greedy_rollout(team_env, nets, params, key, num_envs, record,
+                          team_measure(team_env, descriptors))
 
 
 def score_team(
-    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int
+    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int,
+    descriptors: Sequence[DescriptorSpec] = DEFAULT_DESCRIPTORS,
 ) -> tuple[Scores, Transitions]:
     """Score one genotype over `num_envs` envs (one first episode each); also returns its
     episodes (time-major) for the replay buffer. vmap over genotypes for a batch."""
-    result = greedy_rollout(team_env, nets, params, key, num_envs, Record(transitions=True))
+    result = measured_rollout(team_env, nets, params, key, num_envs, descriptors,
+                              Record(transitions=True))
     scores = Scores(
         fitness=fitness_from_stats(result.stats, team_env.spec.num_agents),
-        descriptors=descriptors_from_stats(result.stats),
+        descriptors=descriptors_from_stats(result.stats, descriptors),
     )
     return scores, result.transitions
 
 
 def score_team_again(
-    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int
+    team_env: TeamEnv, nets: TeamNetworks, params: TeamParams, key: jax.Array, num_envs: int,
+    descriptors: Sequence[DescriptorSpec] = DEFAULT_DESCRIPTORS,
 ) -> Scores:
     """Fitness and descriptors of one genotype over `num_envs` fresh envs, recording no
     episodes: a second look at a team already scored."""
-    stats = greedy_rollout(team_env, nets, params, key, num_envs).stats
+    stats = measured_rollout(team_env, nets, params, key, num_envs, descriptors).stats
     return Scores(fitness=fitness_from_stats(stats, team_env.spec.num_agents),
-                  descriptors=descriptors_from_stats(stats))
+                  descriptors=descriptors_from_stats(stats, descriptors))
 
 
 def score_team_fitness(

@@ -46,12 +46,13 @@ from smax_runtime.runloop import ChunkSchedule, RateMeter, run_chunks
 from qmix_rl.networks import TeamNetworks, TeamParams
 from qmix_rl.pretrain import TrainingDiverged
 from qmix_rl.rollout import (
-    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, greedy_rollout, mean_pairwise_distance,
+    FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, mean_pairwise_distance,
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
 from qd_core.config import SeedsConfig
-from qd_core.scoring import SPREAD_SCALE, descriptors_from_stats
+from qd_core.descriptors import SPREAD_SCALE
+from qd_core.scoring import descriptors_from_stats, measured_rollout
 
 class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state
@@ -234,7 +235,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     @jax.jit
     def evaluate(stacked: TeamParams, key):
         def one(params):
-            stats = greedy_rollout(plain_env, nets, params, key, train.test_envs).stats
+            stats = measured_rollout(plain_env, nets, params, key, train.test_envs).stats
             return jnp.mean(stats.won), descriptors_from_stats(stats)
         # One seed after another: every rollout is already batched over test envs.
         return jax.lax.map(one, stacked)

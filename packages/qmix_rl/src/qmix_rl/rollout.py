@@ -37,10 +37,9 @@ class EpisodeStats(NamedTuple):
     won: jax.Array  # (E,) bool: all enemies dead with an ally alive
     allies_alive: jax.Array  # (E,) allies alive at the episode's end
     length: jax.Array  # (E,) env steps played
-    move_actions: jax.Array  # (E,) movement actions of alive allies
-    attack_actions: jax.Array  # (E,) attack actions of alive allies
-    spread_sum: jax.Array  # (E,) sum over steps of the mean pairwise ally distance
-    spread_steps: jax.Array  # (E,) steps on which at least two allies were alive
+    # One (numerator (E,), denominator (E,)) pair per measure of the rollout's `measure`,
+    # summed over the episode's steps: the descriptors' raw material (qd_core.descriptors).
+    measure_sums: tuple = ()
 
 
 class Transitions(NamedTuple):
@@ -84,28 +83,32 @@ def mean_pairwise_distance(positions: jax.Array, alive: jax.Array) -> tuple[jax.
     return jnp.sum(jnp.where(pair, dist, 0.0)) / jnp.maximum(pairs, 1), pairs > 0
 
 
-def _no_episodes(num_envs: int) -> EpisodeStats:
+# (units before, allies' actions, units after, units at the episode's start, step index)
+# of one env -> one (numerator, denominator) pair per quantity; see `play_rollout`.
+StepMeasure = Callable[..., tuple]
+
+
+def _no_episodes(num_envs: int, num_measures: int) -> EpisodeStats:
     zeros = jnp.zeros((num_envs,))
     return EpisodeStats(episode_return=zeros, won=jnp.zeros((num_envs,), bool),
-                        allies_alive=jnp.zeros((num_envs,)), length=zeros, move_actions=zeros,
-                        attack_actions=zeros, spread_sum=zeros, spread_steps=zeros)
+                        allies_alive=jnp.zeros((num_envs,)), length=zeros,
+                        measure_sums=tuple((zeros, zeros) for _ in range(num_measures)))
 
 
 def _add_step(stats: EpisodeStats, alive_after_step, n_allies: int, active, ends_now, reward,
-              moved, attacked, spread, has_pair) -> EpisodeStats:
-    """The totals after one step: `active` envs were still in their first episode, `moved`
-    and `attacked` mark the alive allies' actions, `alive_after_step` the units after it."""
+              measured: tuple) -> EpisodeStats:
+    """The totals after one step: `active` envs were still in their first episode,
+    `alive_after_step` marks the units after it, `measured` is the step's measures."""
     alive_after = jnp.sum(alive_after_step[:, :n_allies], axis=-1)
     enemies_after = jnp.sum(alive_after_step[:, n_allies:], axis=-1)
+    counted = lambda x: jnp.where(active, x, 0.0)
     return EpisodeStats(
         episode_return=stats.episode_return + jnp.where(active, reward, 0.0),
         won=jnp.where(ends_now, (enemies_after == 0) & (alive_after > 0), stats.won),
         allies_alive=jnp.where(ends_now, alive_after, stats.allies_alive),
         length=stats.length + active,
-        move_actions=stats.move_actions + jnp.sum(moved, axis=-1),
-        attack_actions=stats.attack_actions + jnp.sum(attacked, axis=-1),
-        spread_sum=stats.spread_sum + jnp.where(active & has_pair, spread, 0.0),
-        spread_steps=stats.spread_steps + (active & has_pair),
+        measure_sums=tuple((num + counted(n), den + counted(d))
+                           for (num, den), (n, d) in zip(stats.measure_sums, measured)),
     )
 
 
@@ -116,52 +119,65 @@ def greedy_rollout(
     key: jax.Array,
     num_envs: int,
     record: Record = Record(),
+    measure: Optional[StepMeasure] = None,
 ) -> RolloutResult:
     """Play one episode in each of `num_envs` envs with greedy actions. Jittable;
-    `num_envs` and `record` must be static. Steps after an env's episode ended are
-    played on the frozen terminal state and count for nothing."""
+    `num_envs`, `record` and `measure` must be static. Steps after an env's episode ended
+    are played on the frozen terminal state and count for nothing."""
 
     def greedy(hidden, obs, avail, units, t):
         hidden, q = nets.act_step(params.agent, hidden, obs, avail)
         return hidden, jnp.argmax(q, axis=-1)
 
     return play_rollout(team_env, greedy, nets.initial_hidden((num_envs,)), key, num_envs,
-                        record)
+                        record, measure)
+
+
+def _count_measures(measure: Optional[StepMeasure], env_state, num_allies: int) -> int:
+    if measure is None:
+        return 0
+    one = jax.tree.map(lambda x: x[0], env_state.state)
+    actions = jnp.zeros((num_allies,), jnp.int32)
+    return len(jax.eval_shape(measure, one, actions, one, one, jnp.int32(0)))
 
 
 def play_rollout(team_env: TeamEnv, act: Callable, hidden, key: jax.Array, num_envs: int,
-                 record: Record = Record()) -> RolloutResult:
+                 record: Record = Record(), measure: Optional[StepMeasure] = None
+                 ) -> RolloutResult:
     """`greedy_rollout` with any actor: `act(hidden, obs, avail, units, t)` returns the next
     hidden state and the allies' actions (E, allies) from the batched observations, action
     masks and SMAX unit state (`units`: positions, health, alive, types, cooldowns) at step
     `t`; `hidden` is its initial state (any pytree). Scripted teams play through it, so their
-    episodes are measured exactly as a policy's are."""
+    episodes are measured exactly as a policy's are.
+
+    `measure(before, actions, after, start, t)` (optional) reads one env's SMAX unit states
+    before and after step `t`, its allies' actions and the state its episode started from,
+    and returns (numerator, denominator) pairs that `EpisodeStats.measure_sums` adds up over
+    the episode: what the QD descriptors are made of, computed as the episode runs so that
+    scoring stores no per-step unit states."""
     spec = team_env.spec
     n_allies = spec.num_agents
     reset_keys, step_key = jax.random.split(key)
     obs, world, avail, env_state = jax.vmap(team_env.reset)(jax.random.split(reset_keys, num_envs))
-    stats = _no_episodes(num_envs)
+    stats = _no_episodes(num_envs, _count_measures(measure, env_state, n_allies))
     active = jnp.ones((num_envs,), bool)
     step_env = jax.vmap(lambda k, s, a: team_env.step(k, s, a, auto_reset=False))
+    start = env_state.state
 
     def step(carry, xs):
         step_key_t, t = xs
         obs, world, avail, env_state, hidden, active, stats = carry
         units = env_state.state
         hidden, actions = act(hidden, obs, avail, units, t)
-        ally_alive = units.unit_alive[:, :n_allies]
-        counted = ally_alive & active[:, None]
-        is_move = actions < NUM_MOVE_ACTIONS
         is_attack = actions >= FIRST_ATTACK_ACTION
-        spread, has_pair = jax.vmap(mean_pairwise_distance)(
-            units.unit_positions[:, :n_allies], ally_alive
-        )
         n_obs, n_world, n_avail, n_state, reward, done = step_env(
             jax.random.split(step_key_t, num_envs), env_state, actions
         )
         ends_now = active & done
+        measured = () if measure is None else jax.vmap(
+            measure, in_axes=(0, 0, 0, 0, None))(units, actions, n_state.state, start, t)
         stats = _add_step(stats, n_state.state.unit_alive, n_allies, active, ends_now, reward,
-                          counted & is_move, counted & is_attack, spread, has_pair)
+                          measured)
         out = {}
         if record.transitions:
             out["transitions"] = Transitions(

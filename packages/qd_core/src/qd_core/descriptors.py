@@ -1,0 +1,261 @@
+"""The behaviour descriptors a run can place its teams by, and how an episode measures them.
+
+Every descriptor is a ratio of two sums over a team's episodes: each env step contributes a
+numerator and a denominator (`Measure`), the shared rollout adds them up in its scan carry
+(qmix_rl.rollout), and the descriptor is
+
+    value = sum of numerators / sum of denominators   (pooled over all the team's episodes)
+    descriptor = clip((value - low) / (high - low), 0, 1)
+
+with `low` and `high` the run's range for it (`DescriptorSpec`), 0 where the denominator
+never grew. The grid's 10 bins per descriptor cover [0, 1] after that mapping. A step after
+an env's episode ended counts for nothing. The quantities (map units, SMAX's 32 x 32 map):
+
+- `movement_share` (thesis eq 3.3-3.4): movement / (movement + attack) actions of the alive
+  allies; "stop" counts as neither.
+- `ally_spread` (thesis eq 3.5): the mean pairwise distance between the alive allies, over
+  the steps with at least two of them alive.
+- `melee_depth`: how far the deepest alive melee ally stands past the enemies' current
+  centroid along the battle axis (negative: short of it), over the steps on which a melee
+  ally and an enemy are alive. A flanking melee unit stands behind the enemy.
+- `front_lead`: how far the foremost alive ally stands ahead of the centroid of the other
+  alive allies along the battle axis, over the first `EARLY_STEPS` steps with at least two
+  allies alive. A tanking unit leads the others into the fight.
+- `front_damage_share`: the damage taken by the foremost ally of the step / the damage taken
+  by all allies, summed over the steps (a damage-weighted share). Near 1: one front unit
+  draws the fire.
+
+The battle axis is the unit vector from the allies' starting centroid to the enemies', as
+the playstyle tags measure it (playstyle_eval.tags); "melee" is an attack range under
+`MELEE_MAX_RANGE` (2s3z: zealots).
+
+A new descriptor is one `Descriptor` in `DESCRIPTORS`: its measure of one step of one env,
+and its default range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec
+
+# SMAX discrete actions: 0-3 move, 4 stop, 5+i attack enemy i (qmix_rl.rollout).
+from qmix_rl.rollout import FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, mean_pairwise_distance
+
+# An attack range under this is melee (the playstyle tags' default, melee_max_range).
+MELEE_MAX_RANGE = 3.0
+# The thesis' scale of ally spread: a quarter of the map.
+SPREAD_SCALE = 8.0
+# `front_lead` looks at the opening of a battle, as the tanking tag's 30-step window does.
+EARLY_STEPS = 30
+
+
+class UnitTypes(NamedTuple):
+    """What a measure needs of the scenario, per unit type (index = SMAX unit type)."""
+
+    melee: jax.Array  # bool
+
+
+class StepView(NamedTuple):
+    """One step of one env, as a measure sees it: SMAX unit states before and after the step
+    (`positions` (U, 2), `alive` (U,), `health` (U,), `types` (U,), allies first), the
+    allies' actions, the state the episode started from and the step's index."""
+
+    positions: jax.Array
+    alive: jax.Array
+    health: jax.Array
+    types: jax.Array
+    actions: jax.Array  # (allies,)
+    alive_after: jax.Array
+    health_after: jax.Array
+    start_positions: jax.Array
+    start_alive: jax.Array
+    t: jax.Array
+    num_allies: int
+    unit_types: UnitTypes
+
+
+# (step) -> (numerator, denominator), both float32 scalars.
+Measure = Callable[[StepView], tuple[jax.Array, jax.Array]]
+
+
+@dataclass(frozen=True)
+class Descriptor:
+    name: str
+    label: str  # an axis title
+    default_low: float
+    default_high: float
+    measure: Measure
+    summary: str  # one line for --help and error messages
+
+
+def _centroid(positions: jax.Array, mask: jax.Array) -> jax.Array:
+    w = mask.astype(jnp.float32)
+    return (w @ positions) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def battle_axis(v: StepView) -> jax.Array:
+    n = v.num_allies
+    d = (_centroid(v.start_positions[n:], v.start_alive[n:])
+         - _centroid(v.start_positions[:n], v.start_alive[:n]))
+    return d / jnp.maximum(jnp.linalg.norm(d), 1e-6)
+
+
+def _movement_share(v: StepView):
+    alive = v.alive[:v.num_allies]
+    moves = jnp.sum(alive & (v.actions < NUM_MOVE_ACTIONS))
+    attacks = jnp.sum(alive & (v.actions >= FIRST_ATTACK_ACTION))
+    return moves.astype(jnp.float32), (moves + attacks).astype(jnp.float32)
+
+
+def _ally_spread(v: StepView):
+    spread, has_pair = mean_pairwise_distance(v.positions[:v.num_allies], v.alive[:v.num_allies])
+    return jnp.where(has_pair, spread, 0.0), has_pair.astype(jnp.float32)
+
+
+def _along_axis(v: StepView) -> jax.Array:
+    """(allies,) each ally's position along the battle axis."""
+    return v.positions[:v.num_allies] @ battle_axis(v)
+
+
+def _melee_depth(v: StepView):
+    n = v.num_allies
+    enemy_centre = _centroid(v.positions[n:], v.alive[n:])
+    depth = (v.positions[:n] - enemy_centre) @ battle_axis(v)
+    melee = v.alive[:n] & v.unit_types.melee[v.types[:n]]
+    counted = jnp.any(melee) & jnp.any(v.alive[n:])
+    deepest = jnp.max(jnp.where(melee, depth, -jnp.inf))
+    return jnp.where(counted, deepest, 0.0), counted.astype(jnp.float32)
+
+
+def _front_lead(v: StepView):
+    n = v.num_allies
+    alive = v.alive[:n]
+    along = _along_axis(v)
+    front = jnp.argmax(jnp.where(alive, along, -jnp.inf))
+    others = alive & (jnp.arange(n) != front)
+    rest = jnp.sum(jnp.where(others, along, 0.0)) / jnp.maximum(jnp.sum(others), 1)
+    counted = (v.t < EARLY_STEPS) & (jnp.sum(alive) >= 2)
+    return jnp.where(counted, along[front] - rest, 0.0), counted.astype(jnp.float32)
+
+
+def _front_damage_share(v: StepView):
+    n = v.num_allies
+    alive = v.alive[:n]
+    front = jnp.argmax(jnp.where(alive, _along_axis(v), -jnp.inf))
+    damage = jnp.where(alive, jnp.maximum(v.health[:n] - v.health_after[:n], 0.0), 0.0)
+    return damage[front], jnp.sum(damage)
+
+
+DESCRIPTORS: dict[str, Descriptor] = {d.name: d for d in (
+    Descriptor("movement_share", "movement share", 0.0, 1.0, _movement_share,
+               "movement / (movement + attack) actions of the alive allies"),
+    Descriptor("ally_spread", "ally spread", 0.0, SPREAD_SCALE, _ally_spread,
+               "mean pairwise distance between the alive allies"),
+    Descriptor("melee_depth", "melee depth", -8.0, 4.0, _melee_depth,
+               "how far the deepest melee ally stands past the enemy centroid"),
+    Descriptor("front_lead", "front lead", 0.0, 6.0, _front_lead,
+               f"how far the foremost ally leads the others in the first {EARLY_STEPS} steps"),
+    Descriptor("front_damage_share", "front damage share", 0.0, 1.0, _front_damage_share,
+               "share of the allies' damage taken by the foremost ally"),
+)}
+
+
+class UnknownDescriptorError(ValueError):
+    """A descriptor name that is not in the registry, or a bad range."""
+
+
+def check_descriptors(specs: Sequence[DescriptorSpec]) -> None:
+    if len(specs) != 2:
+        raise UnknownDescriptorError(
+            f"the grid has two axes: give exactly two descriptors, got {len(specs)}")
+    names = [s.name for s in specs]
+    if names[0] == names[1]:
+        raise UnknownDescriptorError(f"give two different descriptors, got {names[0]} twice")
+    for s in specs:
+        if s.name not in DESCRIPTORS:
+            raise UnknownDescriptorError(
+                f"unknown descriptor {s.name!r}; known descriptors are: "
+                + ", ".join(DESCRIPTORS))
+        if not s.low < s.high:
+            raise UnknownDescriptorError(
+                f"the range of {s.name} must have low < high, got {s.low:g} to {s.high:g}")
+
+
+def parse_descriptors(text: str) -> tuple[DescriptorSpec, ...]:
+    """`name[:low:high],name[:low:high]` (a range defaults to the descriptor's own)."""
+    specs = []
+    for part in (p.strip() for p in text.split(",")):
+        name, *bounds = part.split(":")
+        if name not in DESCRIPTORS:
+            raise UnknownDescriptorError(
+                f"unknown descriptor {name!r}; known descriptors are: " + ", ".join(DESCRIPTORS))
+        d = DESCRIPTORS[name]
+        if not bounds:
+            specs.append(DescriptorSpec(name, d.default_low, d.default_high))
+            continue
+        try:
+            low, high = (float(b) for b in bounds)
+        except ValueError:
+            raise UnknownDescriptorError(
+                f"{part!r}: a range is written name:low:high, for example "
+                f"{name}:{d.default_low:g}:{d.default_high:g}") from None
+        specs.append(DescriptorSpec(name, low, high))
+    specs = tuple(specs)
+    check_descriptors(specs)
+    return specs
+
+
+def descriptor_label(name: str) -> str:
+    """An axis title for a descriptor's name."""
+    return DESCRIPTORS[name].label if name in DESCRIPTORS else name.replace("_", " ")
+
+
+def axis_title(name: str, low: float, high: float) -> str:
+    """A heat map's axis title: the descriptor and the raw range its bins cover."""
+    return f"{descriptor_label(name)} ({low:g} to {high:g})"
+
+
+def describe(specs: Sequence[DescriptorSpec]) -> str:
+    return ", ".join(f"{s.name} over [{s.low:g}, {s.high:g}]" for s in specs)
+
+
+def unit_types_of(smax) -> UnitTypes:
+    return UnitTypes(melee=jnp.asarray(smax.unit_type_attack_ranges) < MELEE_MAX_RANGE)
+
+
+def episode_measures(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callable:
+    """The rollout's per-step measures of `specs` for the SMAX env `smax`: a function of
+    (units before, allies' actions, units after, units at the start, step index), one env's
+    SMAX unit states, returning one (numerator, denominator) per descriptor."""
+    measures = tuple(DESCRIPTORS[s.name].measure for s in specs)
+    types = unit_types_of(smax)
+
+    def measure(before, actions, after, start, t):
+        v = StepView(before.unit_positions, before.unit_alive, before.unit_health,
+                     before.unit_types, actions, after.unit_alive, after.unit_health,
+                     start.unit_positions, start.unit_alive, t, num_allies, types)
+        return tuple(tuple(jnp.asarray(x, jnp.float32) for x in m(v)) for m in measures)
+
+    return measure
+
+
+def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
+    """(..., D) descriptors from the rollout's per-env (numerator, denominator) sums, pooled
+    over the env axis (the last axis of each sum)."""
+    out = []
+    for (num, den), s in zip(sums, specs):
+        num, den = jnp.sum(num, axis=-1), jnp.sum(den, axis=-1)
+        value = num / jnp.where(den > 0, den, 1.0)
+        mapped = jnp.clip((value - s.low) / (s.high - s.low), 0.0, 1.0)
+        out.append(jnp.where(den > 0, mapped, 0.0))
+    return jnp.stack(out, axis=-1)
+
+
+__all__ = ["DEFAULT_DESCRIPTORS", "DESCRIPTORS", "SPREAD_SCALE", "Descriptor", "DescriptorSpec", "Measure",
+           "StepView", "UnknownDescriptorError", "check_descriptors", "describe",
+           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "parse_descriptors"]

@@ -1,0 +1,83 @@
+"""A run over descriptors the user chose, as a user runs it: evolve, resume, re-evaluate,
+report."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from qd_cli.main import app
+from qd_core.grid import cell_index
+
+runner = CliRunner()
+TINY = ["--hidden-size", "8", "--mixer-embed-dim", "8", "--mixer-hypernet-hidden", "8",
+        "--num-envs", "4", "--batch-size", "2", "--pg-offspring", "0", "--random-init", "4",
+        "--chunk-iterations", "2", "--checkpoint-every", "2"]
+CHOSEN = "movement_share,melee_depth:-6:3"
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    assert "Traceback" not in result.output
+    return result
+
+
+@pytest.fixture(scope="module")
+def chosen_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("chosen") / "run"
+    result = invoke("evolve", *TINY, "--descriptors", CHOSEN, "--total-steps", 2 * 2 * 4 * 100,
+                    "--out", out)
+    assert result.exit_code == 0, result.output
+    assert "grid over movement_share over [0, 1], melee_depth over [-6, 3]" in " ".join(
+        result.output.split())
+    return out
+
+
+def test_the_run_records_its_descriptors_and_keeps_them_on_resume(chosen_run):
+    recorded = json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"]
+    assert recorded == [{"name": "movement_share", "low": 0.0, "high": 1.0},
+                        {"name": "melee_depth", "low": -6.0, "high": 3.0}]
+    changed = invoke("evolve", "--resume", chosen_run, "--descriptors",
+                     "movement_share,ally_spread")
+    assert changed.exit_code == 2
+    assert "--descriptors cannot be changed on --resume" in " ".join(changed.output.split())
+    more = invoke("evolve", "--resume", chosen_run, "--total-steps", 4 * 2 * 4 * 100)
+    assert more.exit_code == 0, more.output
+    assert json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"] == (
+        recorded)
+
+
+def test_reevaluation_and_report_speak_of_the_chosen_descriptors(chosen_run):
+    result = invoke("reevaluate", chosen_run, "--all-cells", "--num-envs", "16")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "movement share, melee depth (stored)" in text
+    assert "movement-share columns and" in text and "melee-depth rows" in text
+    table = pd.read_csv(chosen_run / "reevaluation.csv", keep_default_na=False)
+    assert {"melee_depth", "stored_melee_depth", "movement_share"} <= set(table.columns)
+    assert "ally_spread" not in table.columns
+    for r in table.to_dict("records"):  # each team where its re-evaluated descriptors put it
+        played = jnp.array([r["movement_share"], r["melee_depth"]])
+        assert r["played_cell"] == int(cell_index(played))
+        assert 0.0 <= r["melee_depth"] <= 1.0
+    assert invoke("report", chosen_run).exit_code == 0
+    page = (chosen_run / "report.html").read_text()
+    assert "x: movement share (columns), y: melee depth (rows" in page
+    assert "melee depth (stored)" in page
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--descriptors", "movement_share,bogus"], "unknown descriptor 'bogus'"),
+    (["--descriptors", "movement_share"], "exactly two descriptors"),
+    (["--descriptors", "movement_share,melee_depth", "--pg-offspring", "1", "--pg-aim",
+      "neighbours"], "default descriptors"),
+])
+def test_bad_descriptors_fail_cleanly_before_compiling(args, message, tmp_path):
+    result = invoke("evolve", *args, "--out", tmp_path / "o")
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.split())
+    assert not (tmp_path / "o").exists()
