@@ -61,8 +61,8 @@ def main() -> None:
         for p in placed:
             rows.append((steps, p.team, p.played_cell, p.win_rate))
             print(f"{steps:>9,} steps  seed {p.team}  cell {p.played_cell:>2}  win "
-                  f"{100 * p.win_rate:5.1f} %  movement share {p.movement_share:.2f}  "
-                  f"spread {p.ally_spread:.2f}", flush=True)
+                  f"{100 * p.win_rate:5.1f} %  movement share {p.descriptor[0]:.2f}  "
+                  f"spread {p.descriptor[1]:.2f}", flush=True)
     last = rows[-1][0]
     end = sorted({c for s, _, c, w in rows if s == last and w >= STRONG_WIN_RATE})
     path = sorted({c for _, _, c, w in rows if w >= STRONG_WIN_RATE})

@@ -83,6 +83,29 @@ def test_front_damage_share_is_the_foremost_allys_part_of_the_damage():
     assert measure("front_damage_share", view) == (pytest.approx(6.0), pytest.approx(7.0))
 
 
+def test_melee_flank_marks_a_step_with_a_melee_ally_behind_the_enemy_and_few_with_it():
+    base = [[0.0, 0.0], [0.0, 1.0], [0.0, 2.0], [0.0, 3.0], [0.0, 4.0]]
+    zealot_behind = [[11.5, 2.0]] + base[1:]  # melee ally 0 is 1.5 past x = 10
+    assert measure("melee_flank", step(zealot_behind + ENEMIES)) == (1.0, 1.0)
+    stalker_behind = base[:2] + [[11.5, 2.0]] + base[3:]  # ranged: not a melee flank
+    assert measure("melee_flank", step(stalker_behind + ENEMIES)) == (0.0, 1.0)
+    three_behind = [[11.5, 2.0], [11.5, 1.0], [11.5, 3.0]] + base[3:]  # a charge, not a flank
+    assert measure("melee_flank", step(three_behind + ENEMIES)) == (0.0, 1.0)
+    won = step(zealot_behind + ENEMIES, alive=[True] * 5 + [False] * 5)
+    assert measure("melee_flank", won) == (0.0, 0.0)  # no enemy left: not a fighting step
+
+
+def test_lead_damage_share_counts_the_damage_of_allies_well_ahead_early_on():
+    allies = [[4.0, 0.0], [1.0, 1.0], [1.0, 2.0], [1.0, 3.0], [1.0, 4.0]]  # ally 0 leads by 3
+    after = [5.0, 8.0, 10.0, 10.0, 10.0] + [10.0] * 5  # it takes 5 of the 7 damage
+    view = step(allies + ENEMIES, health_after=after, t=10)
+    assert measure("lead_damage_share", view) == (pytest.approx(5.0), pytest.approx(7.0))
+    assert measure("lead_damage_share", step(allies + ENEMIES, health_after=after, t=30)) == (
+        0.0, 0.0)  # after the opening
+    close = [[2.5, 0.0]] + allies[1:]  # 1.5 ahead: not a tank's lead
+    assert measure("lead_damage_share", step(close + ENEMIES, health_after=after, t=10))[0] == 0
+
+
 def test_pooled_values_are_mapped_by_their_range_and_clipped():
     specs = (DescriptorSpec("melee_depth", -8.0, 4.0), DescriptorSpec("front_lead", 0.0, 6.0))
     # Two envs: depth sums -4 over 2 steps and 1 over 2 (mean -0.75); lead 60 over 5 (12).
@@ -96,7 +119,7 @@ def test_pooled_values_are_mapped_by_their_range_and_clipped():
 def test_descriptors_are_chosen_by_name_with_their_own_or_a_given_range():
     assert parse_descriptors("movement_share,ally_spread") == DEFAULT_DESCRIPTORS
     assert parse_descriptors("melee_depth:-4:6, front_lead") == (
-        DescriptorSpec("melee_depth", -4.0, 6.0), DescriptorSpec("front_lead", 0.0, 6.0))
+        DescriptorSpec("melee_depth", -4.0, 6.0), DescriptorSpec("front_lead", 0.0, 8.0))
     for bad, says in (("movement_share,bogus", "unknown descriptor 'bogus'"),
                       ("movement_share", "exactly two"),
                       ("front_lead,front_lead", "twice"),
@@ -109,7 +132,7 @@ def test_descriptors_are_chosen_by_name_with_their_own_or_a_given_range():
 def test_a_run_config_records_its_descriptors_and_an_older_one_reads_as_the_thesis():
     cfg = EvolveConfig(descriptors=parse_descriptors("movement_share,melee_depth"))
     again = EvolveConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
-    assert again == cfg and again.descriptors[1] == DescriptorSpec("melee_depth", -8.0, 4.0)
+    assert again == cfg and again.descriptors[1] == DescriptorSpec("melee_depth", -4.0, 2.0)
     older = cfg.to_dict()
     del older["descriptors"]
     assert EvolveConfig.from_dict(older).descriptors == DEFAULT_DESCRIPTORS

@@ -81,3 +81,10 @@ def test_bad_descriptors_fail_cleanly_before_compiling(args, message, tmp_path):
     assert result.exit_code == 2, result.output
     assert message in " ".join(result.output.split())
     assert not (tmp_path / "o").exists()
+
+
+def test_grow_takes_the_descriptors_too_and_refuses_unknown_ones(tmp_path):
+    result = invoke("grow", "--descriptors", "melee_flank,bogus", "--out", tmp_path / "g")
+    assert result.exit_code == 2, result.output
+    assert "unknown descriptor 'bogus'" in " ".join(result.output.split())
+    assert not (tmp_path / "g").exists()

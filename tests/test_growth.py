@@ -27,8 +27,8 @@ from qmix_rl.rollout import greedy_rollout
 def team(i, played, win, fitness=None, stored=-1, share=None, spread=None):
     centre = np.asarray(grid_centroids())[played]
     return PlacedTeam(i, f"t{i}", stored, played, win, win if fitness is None else fitness,
-                      float(centre[0] if share is None else share),
-                      float(centre[1] if spread is None else spread))
+                      (float(centre[0] if share is None else share),
+                       float(centre[1] if spread is None else spread)))
 
 
 def test_neighbours_stay_inside_the_grid_and_mark_diagonals():
@@ -60,7 +60,7 @@ def test_targets_are_cells_next_to_strong_ones_with_the_strongest_start():
     assert cells[:len(axis)] == axis
     assert cells[:2] == [32, 41]  # from the 95 % team, in cell order
     # reach 1 aims at the cell centre itself.
-    assert [by_cell[44].movement_share, by_cell[44].ally_spread] == pytest.approx(
+    assert list(by_cell[44].goal) == pytest.approx(
         np.asarray(grid_centroids())[44].tolist())
 
 
@@ -75,11 +75,11 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     by_cell = {t.cell: t for t in targets}
     assert by_cell[41].attempt == 2 and by_cell[43].attempt == 1
     centre = np.asarray(grid_centroids())[43]
-    assert by_cell[43].movement_share == pytest.approx(0.28 + 3 * (centre[0] - 0.28))
-    assert by_cell[43].ally_spread == pytest.approx(0.40 + 3 * (centre[1] - 0.40))
+    assert by_cell[43].goal == pytest.approx((0.28 + 3 * (centre[0] - 0.28),
+                                              0.40 + 3 * (centre[1] - 0.40)))
     # Clipped to the descriptor range.
     edge = choose_targets([team(0, 99, 0.9)], {}, 8, 0.8, 2, reach=3.0)
-    assert all(0 <= t.movement_share <= 1 and 0 <= t.ally_spread <= 1 for t in edge)
+    assert all(0 <= g <= 1 for t in edge for g in t.goal)
     assert choose_targets([team(0, 42, 0.5)], {}, 8, 0.8, 2, 3.0) == []  # nothing strong
 
 
@@ -106,7 +106,7 @@ def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_t
     assert by_cell[77].attempt == 2
     # The shaping target overshoots the cell's centre from where the team plays.
     centre = np.asarray(grid_centroids())[43]
-    assert by_cell[43].movement_share == pytest.approx(centre[0])  # it plays at the centre
+    assert by_cell[43].goal[0] == pytest.approx(centre[0])  # it plays at the centre
     assert 78 not in cells  # no strong neighbour, and its own team is too weak
     # With nothing strong at all, the own-cell targets are all there is.
     alone = choose_targets(placed[1:], {}, 1, 0.8, 2, 1.5, consolidate_from=0.65)
@@ -119,7 +119,7 @@ def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
     """A seed that plays better than the repertoire's team of its cell replaces it, a weaker
     seed is dropped, and a seed in a cell of its own is kept: the population is the played
     view of the teams and seeds placed on the same battles."""
-    from dataclasses import asdict, replace
+    from dataclasses import replace
 
     from smax_runtime.fileio import atomic_write_csv
 
@@ -127,15 +127,17 @@ def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
     seeds = [team(0, 32, 0.95), team(1, 42, 0.5), team(2, 55, 0.3)]
     labels = [f"t{i}" for i in range(3)] + [f"s{i}" for i in range(3)]
     seeds = [replace(s, label=f"s{i}") for i, s in enumerate(seeds)]
-    atomic_write_csv(tmp_path / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(t) for t in teams])
+    names = ["movement_share", "ally_spread"]
+    atomic_write_csv(tmp_path / PLACEMENT_FILE, PLACEMENT_COLUMNS,
+                     [t.row(names) for t in teams])
     atomic_write_csv(tmp_path / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
-                     [asdict(t) for t in seeds])
+                     [t.row(names) for t in seeds])
     params = [f"params of {x}" for x in labels]
-    population, kept = _round_population(tmp_path, params, labels)
+    population, kept = _round_population(tmp_path, params, labels, names)
     assert kept == ["t0", "s0", "s2"]
     assert population == ["params of t0", "params of s0", "params of s2"]
     with pytest.raises(Exception, match="other teams"):
-        _round_population(tmp_path, params[:5], labels[:5])
+        _round_population(tmp_path, params[:5], labels[:5], names)
 
 
 @pytest.fixture(scope="module")

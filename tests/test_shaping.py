@@ -12,15 +12,14 @@ import pytest
 from conftest import TINY_NET, tiny_config
 from qmix_rl.networks import TeamNetworks
 from qmix_rl.config import QmixLossConfig
-from qd_core.config import SeedsConfig
+from qd_core.config import DescriptorSpec, SeedsConfig
 from qd_core.descriptors import SPREAD_SCALE
 from qd_core.scoring import descriptors_from_stats, measured_rollout
 from qmix_rl.rollout import (
     FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, STOP_ACTION, Record, mean_pairwise_distance,
 )
 from qd_core.shaping import (
-    ShapedTeamEnv, behaviour_bonus, make_seed_trainer, step_ally_spread, step_movement_share,
-    stored_behaviour_bonus, stored_step_behaviour,
+    ShapedTeamEnv, make_seed_trainer, stored_behaviour_bonus, stored_step_behaviour,
 )
 
 
@@ -29,43 +28,68 @@ def shaped_env():
     return ShapedTeamEnv("2s3z")
 
 
-def test_step_share_and_bonus_on_a_hand_made_step(shaped_env):
+def _shaped(env, state, target, weight, spread_target=0.0, spread_weight=0.0):
+    f = jnp.float32
+    return state._replace(target=f(target), weight=f(weight), spread_target=f(spread_target),
+                          spread_weight=f(spread_weight))
+
+
+def test_the_movement_term_of_a_hand_made_step(shaped_env):
     _, _, _, state = shaped_env.reset(jax.random.PRNGKey(0))
     smax = state.smax
     n = shaped_env.num_agents
     alive = smax.state.unit_alive.at[:n].set(jnp.array([True, True, True, True, False]))
     smax = smax.replace(state=smax.state.replace(unit_alive=alive))
-    # Two moves, one stop (neither), one attack; the dead ally's move does not count.
+    state = state._replace(smax=smax)
+    # Two moves, one stop (neither), one attack; the dead ally's move does not count:
+    # share 2 / 3. No spread weight: the bonus is the movement term alone.
     actions = jnp.array([0, 2, STOP_ACTION, FIRST_ATTACK_ACTION, 1])
-    share, defined = step_movement_share(smax, actions, n)
-    assert bool(defined)
-    np.testing.assert_allclose(float(share), 2 / 3, rtol=1e-6)
-    bonus = behaviour_bonus(smax, actions, jnp.float32(0.25), jnp.float32(0.3), n)
+    bonus = shaped_env.bonus(_shaped(shaped_env, state, 0.25, 0.3), actions, smax)
     np.testing.assert_allclose(float(bonus), -0.3 * (2 / 3 - 0.25), rtol=1e-5)
     stopped = jnp.full((n,), STOP_ACTION)  # nobody moved or attacked: no bonus either way
-    assert not bool(step_movement_share(smax, stopped, n)[1])
-    assert float(behaviour_bonus(smax, stopped, jnp.float32(1.0), jnp.float32(1.0), n)) == 0.0
+    assert float(shaped_env.bonus(_shaped(shaped_env, state, 1.0, 1.0), stopped, smax)) == 0.0
 
 
 def test_the_spread_term_measures_the_alive_allies_after_the_step(shaped_env):
     _, _, _, state = shaped_env.reset(jax.random.PRNGKey(0))
     smax = state.smax
     n = shaped_env.num_agents
-    # Allies 0, 1, 2 alive at (0, 0), (4, 0), (0, 3): pair distances 4, 3, 5, mean 4 -> 0.5.
+    # Allies 0, 1, 2 alive at (0, 0), (4, 0), (0, 3) after the step: pair distances 4, 3, 5,
+    # mean 4 -> 0.5 (over 8).
     positions = smax.state.unit_positions.at[:3].set(jnp.array([[0., 0.], [4., 0.], [0., 3.]]))
     alive = smax.state.unit_alive.at[:n].set(jnp.array([True, True, True, False, False]))
     after = smax.replace(state=smax.state.replace(unit_positions=positions, unit_alive=alive))
-    spread, has_pair = step_ally_spread(after, n)
-    assert bool(has_pair)
-    np.testing.assert_allclose(float(spread), 0.5, rtol=1e-5)
     stopped = jnp.full((n,), STOP_ACTION)  # no movement term: the bonus is the spread term
-    bonus = behaviour_bonus(smax, stopped, jnp.float32(0.0), jnp.float32(1.0), n,
-                            spread_target=jnp.float32(0.2), spread_weight=jnp.float32(0.3),
-                            next_smax_state=after)
-    np.testing.assert_allclose(float(bonus), -0.3 * (0.5 - 0.2), rtol=1e-5)
+    shaped = _shaped(shaped_env, state, 0.0, 1.0, 0.2, 0.3)
+    np.testing.assert_allclose(float(shaped_env.bonus(shaped, stopped, after)),
+                               -0.3 * (0.5 - 0.2), rtol=1e-5)
     lone = after.replace(state=after.state.replace(unit_alive=alive.at[1:n].set(False)))
-    assert not bool(step_ally_spread(lone, n)[1])  # one ally alive: no spread, no term
-    assert float(behaviour_bonus(smax, stopped, 0.0, 1.0, n, 0.2, 0.3, lone)) == 0.0
+    assert float(shaped_env.bonus(shaped, stopped, lone)) == 0.0  # one ally: no spread term
+
+
+def test_shaping_pulls_toward_any_descriptor_the_run_chose():
+    """With melee depth as the second descriptor, the second term is its step value after
+    the step, mapped by the run's range and not clipped: a zealot 3 past the enemy centroid
+    along the battle axis, over the range -4 to 2, is at 7 / 6."""
+    specs = (DescriptorSpec("movement_share", 0.0, 1.0), DescriptorSpec("melee_depth", -4.0, 2.0))
+    env = ShapedTeamEnv("2s3z", specs)
+    _, _, _, state = env.reset(jax.random.PRNGKey(0))
+    n = env.num_agents
+    units = state.smax.state
+    melee = np.flatnonzero(np.asarray(env.env.unit_type_attack_ranges)[
+        np.asarray(units.unit_types[:n])] < 3.0)
+    start_allies = np.asarray(units.unit_positions[:n]).mean(0)
+    start_enemies = np.asarray(units.unit_positions[n:]).mean(0)
+    axis = (start_enemies - start_allies) / np.linalg.norm(start_enemies - start_allies)
+    positions = units.unit_positions
+    for i in melee:  # every melee ally short of the enemies but one, 3 past their centroid
+        positions = positions.at[i].set(start_allies)
+    positions = positions.at[melee[0]].set(start_enemies + 3.0 * axis)
+    after = state.smax.replace(state=units.replace(unit_positions=positions))
+    stopped = jnp.full((n,), STOP_ACTION)
+    shaped = _shaped(env, state, 0.0, 0.0, 0.5, 0.2)
+    np.testing.assert_allclose(float(env.bonus(shaped, stopped, after)),
+                               -0.2 * abs((3.0 + 4.0) / 6.0 - 0.5), rtol=1e-4)
 
 
 def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):

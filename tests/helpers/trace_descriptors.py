@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 EARLY_STEPS = 30  # the docstring's opening of a battle
+FLANK_DEPTH, FLANK_MAX_UNITS, TANK_LEAD = 1.0, 2, 2.0
 
 
 def _centroid(pos: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -23,7 +24,8 @@ def raw_values(trace, n_allies: int, melee_types: np.ndarray) -> dict[str, float
     types = np.asarray(trace.unit_types)
     steps, envs = active.shape
     sums = {k: [0.0, 0.0] for k in ("movement_share", "ally_spread", "melee_depth",
-                                     "front_lead", "front_damage_share")}
+                                     "front_lead", "front_damage_share", "melee_flank",
+                                     "lead_damage_share")}
     for e in range(envs):
         start = pos[0, e]
         axis = (_centroid(start[n_allies:], alive[0, e, n_allies:])
@@ -45,12 +47,17 @@ def raw_values(trace, n_allies: int, melee_types: np.ndarray) -> dict[str, float
                 sums["ally_spread"][0] += np.mean(d)
                 sums["ally_spread"][1] += 1
             enemies = alive[t, e, n_allies:]
+            centre = _centroid(pos[t, e, n_allies:], enemies)
             if np.any(a & melee) and np.any(enemies):
-                centre = _centroid(pos[t, e, n_allies:], enemies)
                 sums["melee_depth"][0] += max((p[i] - centre) @ axis for i in idx if melee[i])
                 sums["melee_depth"][1] += 1
             if len(idx) == 0:
                 continue
+            if np.any(enemies):
+                behind = [i for i in idx if (p[i] - centre) @ axis >= FLANK_DEPTH]
+                flank = any(melee[i] for i in behind) and len(behind) <= FLANK_MAX_UNITS
+                sums["melee_flank"][0] += flank
+                sums["melee_flank"][1] += 1
             along = p @ axis
             front = idx[np.argmax(along[idx])]
             if t < EARLY_STEPS and len(idx) >= 2:
@@ -62,4 +69,9 @@ def raw_values(trace, n_allies: int, melee_types: np.ndarray) -> dict[str, float
             damage = np.where(a, np.maximum(health[t, e, :n_allies] - after, 0.0), 0.0)
             sums["front_damage_share"][0] += damage[front]
             sums["front_damage_share"][1] += damage.sum()
+            if t < EARLY_STEPS:
+                lead = [i for i in idx if len(idx) >= 2 and along[i] - np.mean(
+                    [along[j] for j in idx if j != i]) >= TANK_LEAD]
+                sums["lead_damage_share"][0] += sum(damage[i] for i in lead)
+                sums["lead_damage_share"][1] += damage.sum()
     return {k: (num / den if den > 0 else None) for k, (num, den) in sums.items()}

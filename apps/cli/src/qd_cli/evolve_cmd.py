@@ -48,8 +48,8 @@ class EvolveOptions:
               "added, judged on the mean of both scores (0: never, as the thesis)."))]
     descriptors = Annotated[str, typer.Option(
         help=("The grid's two axes, name[:low:high] each, comma-separated (a range defaults "
-              "to the descriptor's own): movement_share, ally_spread, melee_depth, "
-              "front_lead, front_damage_share (docs/descriptors.md)."))]
+              "to the descriptor's own); the descriptors and their formulas are in "
+              "docs/descriptors.md."))]
     batch_size = Annotated[int, typer.Option(
         help="Offspring per iteration (PG + head + Iso+LineDD).")]
     pg_offspring = Annotated[int, typer.Option(

@@ -11,7 +11,7 @@ from qd_cli.common import (
     RunDirOption, OverwriteOption,
     CliError, console, format_count, interrupted, parse_count, prepare_out_dir, user_errors,
 )
-from qd_core.config import GrowthConfig
+from qd_core.config import DEFAULT_DESCRIPTOR_TEXT, GrowthConfig
 
 _D = GrowthConfig()
 
@@ -49,6 +49,9 @@ class GrowOptions:
         help="How far a shaping target overshoots the target cell's centre (1: the centre).")]
     max_attempts = Annotated[int, typer.Option(
         help="Rounds a cell is aimed at, at most.")]
+    descriptors = Annotated[str, typer.Option(
+        help=("The grid's two axes, name[:low:high] each (as qd evolve's): the cells growth "
+              "aims at and shapes its seeds toward (docs/descriptors.md)."))]
     seed = Annotated[int, typer.Option(
         help="PRNG seed: same seed and options, same files.")]
     out = RunDirOption
@@ -71,6 +74,7 @@ def grow(
     strong_win_rate: GrowOptions.strong_win_rate = _D.strong_win_rate,
     reach: GrowOptions.reach = _D.reach,
     max_attempts: GrowOptions.max_attempts = _D.max_attempts,
+    descriptors: GrowOptions.descriptors = DEFAULT_DESCRIPTOR_TEXT,
     seed: GrowOptions.seed = _D.seed,
     out: GrowOptions.out = Path("runs/grow"),
     overwrite: GrowOptions.overwrite = False,
@@ -82,6 +86,7 @@ def grow(
 
     Example: qd grow --init-policy builtin:2s3z --rounds 4 --out runs/grow
     """
+    from qd_core.descriptors import describe
     from qd_core.growth import GROW_STATE_FILE
 
     if resume is not None:
@@ -95,6 +100,7 @@ def grow(
                       f"{cfg.seeds_per_round} seeds x {cfg.seeds.train.total_steps:,} steps "
                       f"and {cfg.evolve_iterations} MAP-Elites iterations"
                       + (f", budget {cfg.budget_minutes:g} min" if cfg.budget_minutes else "")
+                      + f", over {describe(cfg.evolve.descriptors)}"
                       + f"; writing to {out}")
     summary = _grow_with_progress(cfg, out, resume is not None)
     console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "
@@ -103,12 +109,16 @@ def grow(
 
 
 def _new_config(o: dict) -> GrowthConfig:
+    from dataclasses import replace
+
+    from qd_core.descriptors import UnknownDescriptorError, parse_descriptors
     from qd_core.growth import starting_teams
     from qmix_rl.checkpoint import CheckpointError
 
-    with user_errors(CheckpointError):
+    with user_errors(CheckpointError, UnknownDescriptorError):
         cfg = _D.with_options(
             init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
+            evolve=replace(_D.evolve, descriptors=parse_descriptors(o["descriptors"])),
             seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
                                  "path_snapshots", "consolidate_from", "placement_envs",

@@ -69,17 +69,25 @@ class SeedsConfig:
     spread_targets: tuple[float, ...] = ()
     spread_weight: float = 0.1
     train: PretrainConfig = field(default_factory=seed_pretrain_defaults)
+    # What `targets` and `spread_targets` aim at: the first and the second of these
+    # descriptors, each target in its [0, 1] units (growth shapes toward its run's cells).
+    descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
 
     def __post_init__(self):  # JSON gives lists
         object.__setattr__(self, "targets", tuple(map(float, self.targets)))
         object.__setattr__(self, "spread_targets", tuple(map(float, self.spread_targets)))
+        object.__setattr__(self, "descriptors", descriptor_specs(self.descriptors))
 
     def validate(self) -> None:
+        from qd_core.descriptors import check_descriptors
+
+        check_descriptors(self.descriptors)
         if not self.targets:
             raise ValueError("give at least one behaviour target")
+        first, second = (d.name.replace("_", " ") for d in self.descriptors)
         for t in self.targets:
             if not 0.0 <= t <= 1.0:
-                raise ValueError(f"a target is a movement share in [0, 1], got {t}")
+                raise ValueError(f"a target is a {first} in [0, 1], got {t}")
         if not self.weight > 0:
             raise ValueError(f"the shaping weight must be positive, got {self.weight}")
         if self.spread_targets:
@@ -89,7 +97,8 @@ class SeedsConfig:
                     f"{len(self.spread_targets)} spread targets for {len(self.targets)} seeds")
             for t in self.spread_targets:
                 if not 0.0 <= t <= 1.0:
-                    raise ValueError(f"a spread target is an ally spread in [0, 1], got {t}")
+                    raise ValueError(f"a spread target is {'an' if second[0] in 'aeiou' else 'a'} "
+                                 f"{second} in [0, 1], got {t}")
             if not self.spread_weight > 0:
                 raise ValueError(
                     f"the spread shaping weight must be positive, got {self.spread_weight}")
@@ -293,7 +302,9 @@ def growth_evolve_defaults() -> EvolveConfig:
 @dataclass(frozen=True)
 class GrowthConfig:
     """One growth run. `seeds.init_policy` and `seeds.targets` are set per round; the
-    network sizes are the first starting team's."""
+    network sizes are the first starting team's. The run's grid is `evolve.descriptors`:
+    placement, targets and MAP-Elites use them, and the seeds are shaped toward them
+    (whatever `seeds.descriptors` says)."""
 
     init_policies: tuple[str, ...] = ("builtin:2s3z",)
     rounds: int = 4
@@ -340,9 +351,9 @@ class GrowthConfig:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
         self.seeds.train.validate()
-        if self.evolve.descriptors != DEFAULT_DESCRIPTORS:
-            raise ValueError("growth shapes its seeds toward movement share and ally spread; "
-                             "grow with the default descriptors")
+        from qd_core.descriptors import check_descriptors
+
+        check_descriptors(self.evolve.descriptors)
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
             raise ValueError("the shaping weights must be positive")
 

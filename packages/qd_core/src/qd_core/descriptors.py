@@ -24,6 +24,13 @@ an env's episode ended counts for nothing. The quantities (map units, SMAX's 32 
 - `front_damage_share`: the damage taken by the foremost ally of the step / the damage taken
   by all allies, summed over the steps (a damage-weighted share). Near 1: one front unit
   draws the fire.
+- `melee_flank`: the share of the fighting steps (an ally and an enemy alive) on which a melee
+  ally stands at least `FLANK_DEPTH` past the enemies' current centroid along the battle
+  axis while at most `FLANK_MAX_UNITS` allies do: the Flanking melee unit tag's condition,
+  step by step.
+- `lead_damage_share`: over the first `EARLY_STEPS` steps, the damage taken by allies that
+  stand at least `TANK_LEAD` ahead of the other alive allies' centroid along the battle axis
+  / the damage taken by all allies: the Single unit tanking tag's condition, as a share.
 
 The battle axis is the unit vector from the allies' starting centroid to the enemies', as
 the playstyle tags measure it (playstyle_eval.tags); "melee" is an attack range under
@@ -50,8 +57,15 @@ from qmix_rl.rollout import FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, mean_pairwise
 MELEE_MAX_RANGE = 3.0
 # The thesis' scale of ally spread: a quarter of the map.
 SPREAD_SCALE = 8.0
-# `front_lead` looks at the opening of a battle, as the tanking tag's 30-step window does.
+# `front_lead` and `lead_damage_share` look at the opening of a battle, as the tanking tag's
+# 30-step window does.
 EARLY_STEPS = 30
+# The flanking and tanking tags' default geometry (playstyle_eval.tags.TagThresholds): a
+# flanker stands at least FLANK_DEPTH past the enemy centroid, and at most FLANK_MAX_UNITS
+# allies do so; a tank leads the other allies' centroid by at least TANK_LEAD.
+FLANK_DEPTH = 1.0
+FLANK_MAX_UNITS = 2
+TANK_LEAD = 2.0
 
 
 class UnitTypes(NamedTuple):
@@ -91,6 +105,10 @@ class Descriptor:
     default_high: float
     measure: Measure
     summary: str  # one line for --help and error messages
+    # A shaping bonus rewards what a step did: a descriptor of where the units stand is
+    # measured for it on the state *after* the step, one of the step's actions or damage
+    # on the step itself (qd_core.shaping).
+    shaped_after: bool = False
 
 
 def _centroid(positions: jax.Array, mask: jax.Array) -> jax.Array:
@@ -143,6 +161,37 @@ def _front_lead(v: StepView):
     return jnp.where(counted, along[front] - rest, 0.0), counted.astype(jnp.float32)
 
 
+def _melee_flank(v: StepView):
+    n = v.num_allies
+    enemy_centre = _centroid(v.positions[n:], v.alive[n:])
+    behind = v.alive[:n] & ((v.positions[:n] - enemy_centre) @ battle_axis(v) >= FLANK_DEPTH)
+    melee = v.unit_types.melee[v.types[:n]]
+    flanking = jnp.any(behind & melee) & (jnp.sum(behind) <= FLANK_MAX_UNITS)
+    fighting = jnp.any(v.alive[n:]) & jnp.any(v.alive[:n])
+    return (flanking & fighting).astype(jnp.float32), fighting.astype(jnp.float32)
+
+
+def _others_centroid_lead(v: StepView) -> jax.Array:
+    """(allies,) how far each alive ally stands ahead of the other alive allies' centroid
+    along the battle axis (0 for an ally with no other alive)."""
+    n = v.num_allies
+    alive = v.alive[:n]
+    along = _along_axis(v)
+    others = alive[None, :] & ~jnp.eye(n, dtype=bool)
+    rest = (others.astype(jnp.float32) @ along) / jnp.maximum(jnp.sum(others, axis=1), 1)
+    return jnp.where(alive & jnp.any(others, axis=1), along - rest, 0.0)
+
+
+def _lead_damage_share(v: StepView):
+    n = v.num_allies
+    alive = v.alive[:n]
+    damage = jnp.where(alive, jnp.maximum(v.health[:n] - v.health_after[:n], 0.0), 0.0)
+    leading = _others_centroid_lead(v) >= TANK_LEAD
+    early = v.t < EARLY_STEPS
+    return (jnp.where(early, jnp.sum(jnp.where(leading, damage, 0.0)), 0.0),
+            jnp.where(early, jnp.sum(damage), 0.0))
+
+
 def _front_damage_share(v: StepView):
     n = v.num_allies
     alive = v.alive[:n]
@@ -155,13 +204,24 @@ DESCRIPTORS: dict[str, Descriptor] = {d.name: d for d in (
     Descriptor("movement_share", "movement share", 0.0, 1.0, _movement_share,
                "movement / (movement + attack) actions of the alive allies"),
     Descriptor("ally_spread", "ally spread", 0.0, SPREAD_SCALE, _ally_spread,
-               "mean pairwise distance between the alive allies"),
-    Descriptor("melee_depth", "melee depth", -8.0, 4.0, _melee_depth,
-               "how far the deepest melee ally stands past the enemy centroid"),
-    Descriptor("front_lead", "front lead", 0.0, 6.0, _front_lead,
-               f"how far the foremost ally leads the others in the first {EARLY_STEPS} steps"),
+               "mean pairwise distance between the alive allies", shaped_after=True),
+    # The default ranges cover the bundled 2s3z teams and room beyond them: over the 50 of
+    # builtin:2s3z_seeds and builtin:2s3z (bench/descriptor_ranges.py) melee depth runs
+    # from -3.4 to -0.1, front lead from 1.4 to 6.5, front damage share from 0.19 to 0.53.
+    Descriptor("melee_depth", "melee depth", -4.0, 2.0, _melee_depth,
+               "how far the deepest melee ally stands past the enemy centroid",
+               shaped_after=True),
+    Descriptor("front_lead", "front lead", 0.0, 8.0, _front_lead,
+               f"how far the foremost ally leads the others in the first {EARLY_STEPS} steps",
+               shaped_after=True),
     Descriptor("front_damage_share", "front damage share", 0.0, 1.0, _front_damage_share,
                "share of the allies' damage taken by the foremost ally"),
+    Descriptor("melee_flank", "melee flank", 0.0, 0.5, _melee_flank,
+               "share of the fighting steps on which a melee ally flanks the enemy",
+               shaped_after=True),
+    Descriptor("lead_damage_share", "lead damage share", 0.0, 1.0, _lead_damage_share,
+               f"share of the first {EARLY_STEPS} steps' damage taken by an ally "
+               f"{TANK_LEAD:g} ahead of the others"),
 )}
 
 
@@ -244,6 +304,30 @@ def episode_measures(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> 
     return measure
 
 
+def step_terms(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callable:
+    """What a shaping bonus reads of one env step, per descriptor of `specs`: (the step's
+    value mapped by the descriptor's range, not clipped, so that a team beyond the range
+    still feels the pull back; whether the step measured it at all). A function of (SMAX
+    unit states before and after the step, allies' actions, units at the episode's start,
+    step index); see `Descriptor.shaped_after`."""
+    chosen = tuple(DESCRIPTORS[s.name] for s in specs)
+    types = unit_types_of(smax)
+
+    def terms(before, actions, after, start, t):
+        out = []
+        for d, s in zip(chosen, specs):
+            at = after if d.shaped_after else before
+            v = StepView(at.unit_positions, at.unit_alive, at.unit_health, at.unit_types,
+                         actions, after.unit_alive, after.unit_health, start.unit_positions,
+                         start.unit_alive, t + 1 if d.shaped_after else t, num_allies, types)
+            num, den = (jnp.asarray(x, jnp.float32) for x in d.measure(v))
+            value = num / jnp.where(den > 0, den, 1.0)
+            out.append(((value - s.low) / (s.high - s.low), den > 0))
+        return tuple(out)
+
+    return terms
+
+
 def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
     """(..., D) descriptors from the rollout's per-env (numerator, denominator) sums, pooled
     over the env axis (the last axis of each sum)."""
@@ -258,4 +342,4 @@ def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
 
 __all__ = ["DEFAULT_DESCRIPTORS", "DESCRIPTORS", "SPREAD_SCALE", "Descriptor", "DescriptorSpec", "Measure",
            "StepView", "UnknownDescriptorError", "check_descriptors", "describe",
-           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "parse_descriptors"]
+           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "step_terms", "parse_descriptors"]

@@ -47,7 +47,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Callable, NamedTuple, Optional, Sequence
@@ -93,8 +93,13 @@ class PlacedTeam:
     played_cell: int
     win_rate: float
     fitness: float
-    movement_share: float
-    ally_spread: float
+    descriptor: tuple[float, float]  # the run's two descriptors on the placement's battles
+
+    def row(self, names: Sequence[str]) -> dict:
+        """Its row of placement.csv, whose descriptor columns are named `names`."""
+        return dict(team=self.team, label=self.label, stored_cell=self.stored_cell,
+                    played_cell=self.played_cell, win_rate=self.win_rate, fitness=self.fitness,
+                    **dict(zip(names, self.descriptor)))
 
 
 # A target is reached either from a strong neighbour, which the shaping moves a cell, or,
@@ -108,8 +113,7 @@ AIM_OWN_CELL = "own cell"
 class Target:
     cell: int
     start: PlacedTeam
-    movement_share: float  # the shaping targets
-    ally_spread: float
+    goal: tuple[float, float]  # the shaping targets, one per descriptor
     attempt: int  # 1 for a cell's first try
     aim: str = AIM_NEIGHBOUR  # or AIM_OWN_CELL
 
@@ -179,9 +183,9 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     centroids = np.asarray(grid_centroids(grid_shape))
     targets = []
     for cell, start, aim_kind in chosen[:count]:
-        aim = np.array([start.movement_share, start.ally_spread])
+        aim = np.array(start.descriptor)
         aim = np.clip(aim + reach * (centroids[cell] - aim), 0.0, 1.0)
-        targets.append(Target(cell, start, float(aim[0]), float(aim[1]),
+        targets.append(Target(cell, start, (float(aim[0]), float(aim[1])),
                               attempts.get(cell, 0) + 1, aim_kind))
     return targets
 
@@ -222,7 +226,7 @@ def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequ
         _placement_fn(scenario, network, num_envs, tuple(descriptors))(stacked, key))
     cells = np.asarray(cell_index(jnp.asarray(desc[:n])))
     return [PlacedTeam(i, labels[i], int(stored[i]), int(cells[i]), float(won[i]),
-                       float(fitness[i]), float(desc[i, 0]), float(desc[i, 1]))
+                       float(fitness[i]), (float(desc[i, 0]), float(desc[i, 1])))
             for i in range(n)]
 
 
@@ -291,10 +295,19 @@ def _read_population(rdir: Path) -> tuple[list[TeamParams], list[str]]:
     return [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(labels))], labels
 
 
+# The descriptor columns are named after the run's descriptors (these: the thesis' two).
 PLACEMENT_COLUMNS = ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness",
                      "movement_share", "ally_spread")
 TARGET_COLUMNS = ("seed", "target_cell", "attempt", "start", "start_played_cell",
                   "start_win_rate", "target_movement_share", "target_ally_spread", "aim")
+
+
+def placement_columns(names: Sequence[str]) -> tuple[str, ...]:
+    return (*PLACEMENT_COLUMNS[:6], *names)
+
+
+def target_columns(names: Sequence[str]) -> tuple[str, ...]:
+    return (*TARGET_COLUMNS[:6], *(f"target_{n}" for n in names), TARGET_COLUMNS[-1])
 
 
 def _attempts(out: Path, r: int) -> dict[int, int]:
@@ -307,22 +320,25 @@ def _attempts(out: Path, r: int) -> dict[int, int]:
     return counts
 
 
-def _round_population(rdir: Path, teams: list[TeamParams], labels: list[str]):
+def _round_population(rdir: Path, teams: list[TeamParams], labels: list[str],
+                      names: Sequence[str]):
     """The teams a round's MAP-Elites starts from: of the round's teams and seeds (in that
     order in `teams`), one per cell where they play on the placement's battles, the
     stronger kept (`played_view`)."""
-    placed = _read_placements([rdir / PLACEMENT_FILE, rdir / SEED_PLACEMENT_FILE], labels)
+    placed = _read_placements([rdir / PLACEMENT_FILE, rdir / SEED_PLACEMENT_FILE], labels,
+                              names)
     keep = sorted(t.team for t in played_view(placed).values())
     return [teams[i] for i in keep], [labels[i] for i in keep]
 
 
-def _read_placements(paths: Sequence[Path], labels: Sequence[str]) -> list[PlacedTeam]:
+def _read_placements(paths: Sequence[Path], labels: Sequence[str],
+                     names: Sequence[str]) -> list[PlacedTeam]:
     """The placements in the CSV files `paths`, in order, checked to be those of the teams
-    named `labels`."""
+    named `labels`; `names` are the run's descriptors."""
     rows = [row for path in paths for row in _read_csv(path)]
     placed = [PlacedTeam(i, row["label"], int(row["stored_cell"]), int(row["played_cell"]),
                          float(row["win_rate"]), float(row["fitness"]),
-                         float(row["movement_share"]), float(row["ally_spread"]))
+                         tuple(float(row[n]) for n in names))
               for i, row in enumerate(rows)]
     if [p.label for p in placed] != list(labels):
         raise RepertoireError(f"{paths[0].parent} holds placements of other teams than its "
@@ -398,6 +414,8 @@ class _Growth:
                           "stopped": None}
             _write_state(out, self.state)
         self.finished = {tuple(x) for x in self.state["finished"]}
+        self.descriptors = self.cfg.evolve.descriptors
+        self.names = [d.name for d in self.descriptors]
         self.start, self.base_elapsed = time.perf_counter(), float(self.state["elapsed_s"])
         self.on_progress = on_progress
         self.seed_progress = seed_progress or (lambda p: None)
@@ -424,16 +442,16 @@ class _Growth:
         cfg = self.cfg
         self.report(r, "place", f"placing {len(teams)} teams on {cfg.placement_envs} fresh envs")
         placed = place_teams(teams, team_labels, stored, self.scenario, self.network,
-                             cfg.placement_envs, placement_key(cfg.seed, r))
+                             cfg.placement_envs, placement_key(cfg.seed, r), self.descriptors)
         targets = choose_targets(placed, _attempts(self.out, r), cfg.seeds_per_round,
                                  cfg.strong_win_rate, cfg.max_attempts, cfg.reach,
                                  consolidate_from=cfg.consolidate_from)
-        atomic_write_csv(rdir / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
-        atomic_write_csv(rdir / TARGETS_FILE, TARGET_COLUMNS, [dict(
+        atomic_write_csv(rdir / PLACEMENT_FILE, placement_columns(self.names),
+                         [p.row(self.names) for p in placed])
+        atomic_write_csv(rdir / TARGETS_FILE, target_columns(self.names), [dict(
             seed=i, target_cell=t.cell, attempt=t.attempt, start=t.start.label,
             start_played_cell=t.start.played_cell, start_win_rate=t.start.win_rate,
-            target_movement_share=round(t.movement_share, 4),
-            target_ally_spread=round(t.ally_spread, 4), aim=t.aim)
+            **{f"target_{n}": round(g, 4) for n, g in zip(self.names, t.goal)}, aim=t.aim)
             for i, t in enumerate(targets)])
         strong = sum(t.win_rate >= cfg.strong_win_rate for t in played_view(placed).values())
         self.done(r, "place")
@@ -454,8 +472,9 @@ class _Growth:
                                 f"{cfg.seeds.train.total_steps:,} env steps each")
         seeds_cfg = replace(
             cfg.seeds, init_policy=cfg.init_policies[0],
-            targets=tuple(float(x["target_movement_share"]) for x in rows),
-            spread_targets=tuple(float(x["target_ally_spread"]) for x in rows),
+            targets=tuple(float(x[f"target_{self.names[0]}"]) for x in rows),
+            spread_targets=tuple(float(x[f"target_{self.names[1]}"]) for x in rows),
+            descriptors=self.descriptors,
             train=replace(cfg.seeds.train, seed=cfg.seed * 1000 + r))
         run_seeds(seeds_cfg, seeds_dir, self.seed_progress,
                   starts=[by_label[x["start"]] for x in rows],
@@ -463,8 +482,8 @@ class _Growth:
         self.done(r, "shape")
         seeds = _read_csv(seeds_dir / SEEDS_FILE)
         self.report(r, "shape", "; ".join(
-            f"seed {x['seed']} -> ({float(x['movement_share']):.2f}, "
-            f"{float(x['ally_spread']):.2f}) {100 * float(x['test_win_rate']):.0f}%"
+            f"seed {x['seed']} -> ({float(x[self.names[0]]):.2f}, "
+            f"{float(x[self.names[1]]):.2f}) {100 * float(x['test_win_rate']):.0f}%"
             for x in seeds))
 
     def evolve(self, r: int, rdir: Path, seeds_dir: Path, teams, team_labels) -> None:
@@ -474,11 +493,11 @@ class _Growth:
             # The round's placement key: the seeds play the teams' battles.
             placed_seeds = place_teams(seed_teams, seed_labels, [-1] * len(seed_teams),
                                        scenario, network, cfg.placement_envs,
-                                       placement_key(cfg.seed, r))
-            atomic_write_csv(rdir / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
-                             [asdict(p) for p in placed_seeds])
+                                       placement_key(cfg.seed, r), self.descriptors)
+            atomic_write_csv(rdir / SEED_PLACEMENT_FILE, placement_columns(self.names),
+                             [p.row(self.names) for p in placed_seeds])
         population, population_labels = _round_population(
-            rdir, list(teams) + seed_teams, team_labels + seed_labels)
+            rdir, list(teams) + seed_teams, team_labels + seed_labels, self.names)
         _write_population(rdir, population, population_labels)
         evolve_dir = rdir / "evolve"
         continuing = _evolve_stage_can_continue(evolve_dir)
@@ -590,9 +609,12 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
     from qd_core.repertoire import save_repertoire
 
     teams, team_labels, stored = _round_teams(out, last + 1, initial, labels)
+    descriptors = cfg.evolve.descriptors
+    names = [d.name for d in descriptors]
     placed = place_teams(teams, team_labels, stored, cfg.evolve.scenario, cfg.evolve.network,
-                         cfg.placement_envs, placement_key(cfg.seed, last + 1))
-    atomic_write_csv(out / PLACEMENT_FILE, PLACEMENT_COLUMNS, [asdict(p) for p in placed])
+                         cfg.placement_envs, placement_key(cfg.seed, last + 1), descriptors)
+    atomic_write_csv(out / PLACEMENT_FILE, placement_columns(names),
+                     [p.row(names) for p in placed])
     rep = placed_repertoire(teams, placed, load_repertoire(round_dir(out, last) / "evolve"))
     save_repertoire(out / REPERTOIRE_FILE,
                     _Cells(rep.genotypes, rep.fitness, rep.descriptor, rep.centroid),
@@ -612,7 +634,7 @@ def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],
     genotypes = jax.tree.map(np.zeros_like, template.genotypes)
     for cell, team in played_view(placed).items():
         fitness[cell] = team.fitness
-        descriptors[cell] = (team.movement_share, team.ally_spread)
+        descriptors[cell] = team.descriptor
         for leaf, value in zip(jax.tree.leaves(genotypes), jax.tree.leaves(teams[team.team])):
             leaf[cell] = np.asarray(value)
     return replace(template, genotypes=genotypes, fitness=fitness, descriptor=descriptors,
@@ -629,7 +651,7 @@ def round_repertoire(out: Path, r: int) -> Repertoire:
     teams, team_labels, _ = _round_teams(out, r + 1, initial, labels)
     following = round_dir(out, r + 1) / PLACEMENT_FILE
     placed = _read_placements([following if following.is_file() else out / PLACEMENT_FILE],
-                              team_labels)
+                              team_labels, [d.name for d in cfg.evolve.descriptors])
     return placed_repertoire(teams, placed, load_repertoire(round_dir(out, r) / "evolve"))
 
 

@@ -50,46 +50,19 @@ from qmix_rl.rollout import (
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
-from qd_core.config import SeedsConfig
-from qd_core.descriptors import SPREAD_SCALE
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, SeedsConfig
+from qd_core.descriptors import SPREAD_SCALE, step_terms
 from qd_core.scoring import descriptors_from_stats, measured_rollout
 
 class ShapedState(NamedTuple):
     smax: Any  # JaxMARL's env state
-    target: jax.Array  # () this env's team's target movement share
+    # The targets and weights of the run's two descriptors (by default movement share and
+    # ally spread, hence the names), each target in the descriptor's [0, 1] units.
+    target: jax.Array  # () this env's team's target of the first descriptor
     weight: jax.Array  # () its shaping weight
-    spread_target: jax.Array  # () its target ally spread
-    spread_weight: jax.Array  # () 0 when the seed has no spread target
-
-
-def step_movement_share(smax_state, actions: jax.Array, num_allies: int):
-    """This step's movement share over the alive allies ("stop" counts as neither), and
-    whether any of them moved or attacked: the descriptor's per-step term."""
-    alive = smax_state.state.unit_alive[:num_allies]
-    moves = jnp.sum(alive & (actions < NUM_MOVE_ACTIONS))
-    acted = moves + jnp.sum(alive & (actions >= FIRST_ATTACK_ACTION))
-    return moves / jnp.maximum(acted, 1), acted > 0
-
-
-def step_ally_spread(smax_state, num_allies: int):
-    """The alive allies' mean pairwise distance over SPREAD_SCALE, and whether two allies are
-    alive to measure it. Not clipped: the descriptor clips only its episode mean, and a
-    clipped step term would give no signal to a team spread wider than SPREAD_SCALE."""
-    units = smax_state.state
-    spread, has_pair = mean_pairwise_distance(units.unit_positions[:num_allies],
-                                              units.unit_alive[:num_allies])
-    return spread / SPREAD_SCALE, has_pair
-
-
-def behaviour_bonus(smax_state, actions, target, weight, num_allies: int,
-                    spread_target=0.0, spread_weight=0.0, next_smax_state=None) -> jax.Array:
-    """The shaping bonus of one step: `smax_state` before it, `next_smax_state` after it
-    (needed only with a spread weight)."""
-    share_terms = step_movement_share(smax_state, actions, num_allies)
-    spread_terms = (None if next_smax_state is None
-                    else step_ally_spread(next_smax_state, num_allies))
-    return bonus_from_terms(share_terms, target, weight, spread_terms, spread_target,
-                            spread_weight)
+    spread_target: jax.Array  # () its target of the second descriptor
+    spread_weight: jax.Array  # () 0 when the seed has no second target
+    start: Any  # SMAX's unit state at the episode's start (the battle axis)
 
 
 def bonus_from_terms(share_terms, target, weight, spread_terms=None, spread_target=0.0,
@@ -144,26 +117,43 @@ def stored_behaviour_bonus(actions, world_state, valid, target, weight, spread_t
 
 
 class ShapedTeamEnv(TeamEnv):
-    """TeamEnv whose reward carries the behaviour bonus. The target and weight live in the
-    env state (a `ShapedState`), so one compiled program serves every target; set them after
-    reset. Observations are the plain ones: a seed is an ordinary team."""
+    """TeamEnv whose reward carries the behaviour bonus toward targets on `descriptors`
+    (the module docstring's formula, with each descriptor's per-step value in place of
+    movement share and spread: qd_core.descriptors.step_terms). The targets and weights
+    live in the env state (a `ShapedState`), so one compiled program serves every target;
+    set them after reset. Observations are the plain ones: a seed is an ordinary team."""
+
+    def __init__(self, scenario: str,
+                 descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS):
+        super().__init__(scenario)
+        self.descriptors = tuple(descriptors)
+        self._terms = step_terms(self.descriptors, self.env, self.num_agents)
 
     def reset(self, key: jax.Array):
         obs, world, avail, smax = super().reset(key)
         zero = jnp.zeros(())
-        return obs, world, avail, ShapedState(smax, zero, zero, zero, zero)
+        return obs, world, avail, ShapedState(smax, zero, zero, zero, zero, smax.state)
 
     def step(self, key: jax.Array, state: ShapedState, actions: jax.Array, auto_reset: bool):
         if auto_reset:
             raise ValueError("ShapedTeamEnv steps through step_batch_auto_reset")
         obs, world, avail, smax, reward, done = super().step(key, state.smax, actions, False)
-        bonus = behaviour_bonus(state.smax, actions, state.target, state.weight,
-                                self.num_agents, state.spread_target, state.spread_weight, smax)
-        return obs, world, avail, state._replace(smax=smax), reward + bonus, done
+        return (obs, world, avail, state._replace(smax=smax),
+                reward + self.bonus(state, actions, smax), done)
+
+    def bonus(self, state: ShapedState, actions: jax.Array, next_smax) -> jax.Array:
+        """The shaping bonus of one step from `state` with the allies' `actions` to SMAX's
+        `next_smax`. A descriptor's step value is not clipped: the descriptor clips only its
+        episode mean, and a clipped step term would give no pull to a team beyond its range."""
+        first, second = self._terms(state.smax.state, actions, next_smax.state, state.start,
+                                    state.smax.state.step)
+        return bonus_from_terms(first, state.target, state.weight, second,
+                                state.spread_target, state.spread_weight)
 
     def step_batch_auto_reset(self, keys: jax.Array, states: ShapedState, actions: jax.Array):
         obs, world, avail, new, reward, done = super().step_batch_auto_reset(keys, states, actions)
-        # A fresh episode keeps its env's targets and weights (reset would zero them).
+        # A fresh episode keeps its env's targets and weights (reset would zero them); its
+        # `start` is its own, from the reset.
         new = new._replace(target=states.target, weight=states.weight,
                            spread_target=states.spread_target,
                            spread_weight=states.spread_weight)
@@ -190,7 +180,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     cfg.validate()
     train = cfg.train
     plain_env = TeamEnv(train.scenario)
-    shaped_env = ShapedTeamEnv(train.scenario)
+    shaped_env = ShapedTeamEnv(train.scenario, cfg.descriptors)
     # One device: the seeds are already a batch (vmapped), each with few envs.
     trainer = make_pretrainer(train, shaped_env, nets, make_mesh(1))
     tx = make_optimizer(train)
@@ -235,8 +225,9 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     @jax.jit
     def evaluate(stacked: TeamParams, key):
         def one(params):
-            stats = measured_rollout(plain_env, nets, params, key, train.test_envs).stats
-            return jnp.mean(stats.won), descriptors_from_stats(stats)
+            stats = measured_rollout(plain_env, nets, params, key, train.test_envs,
+                                     cfg.descriptors).stats
+            return jnp.mean(stats.won), descriptors_from_stats(stats, cfg.descriptors)
         # One seed after another: every rollout is already batched over test envs.
         return jax.lax.map(one, stacked)
 
@@ -278,6 +269,13 @@ SEEDS_FILE = "seeds.csv"
 SEEDS_CONFIG_FILE = "config.json"
 SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", "test_win_rate",
                  "movement_share", "ally_spread")
+
+
+def seeds_columns(descriptors: Sequence[DescriptorSpec]) -> tuple[str, ...]:
+    """seeds.csv's columns: SEEDS_COLUMNS with the run's descriptors' names."""
+    first, second = (d.name for d in descriptors)
+    return ("seed", "file", f"target_{first}", f"target_{second}", "test_win_rate", first,
+            second)
 
 
 PATH_DIR = "path"
@@ -394,6 +392,7 @@ def _write_seeds(out: Path, params, won, desc, cfg: SeedsConfig, spec,
                  start_labels: Optional[Sequence[str]]) -> list[dict]:
     """seed_<i>.safetensors per seed, then seeds.csv, which marks the run complete."""
     rows = []
+    columns = seeds_columns(cfg.descriptors)
     for i, target in enumerate(cfg.targets):
         seed_params = jax.tree.map(lambda x, i=i: x[i], params)
         spread_target = cfg.spread_targets[i] if cfg.spread_targets else None
@@ -404,10 +403,9 @@ def _write_seeds(out: Path, params, won, desc, cfg: SeedsConfig, spec,
             extra.update(spread_target=spread_target, spread_weight=cfg.spread_weight)
         save_policy(out / seed_file(i), seed_params, spec, cfg.train.network,
                     cfg.train.to_dict(), extra=extra)
-        rows.append(dict(seed=i, file=seed_file(i), target_movement_share=target,
-                         target_ally_spread="" if spread_target is None else spread_target,
-                         test_win_rate=round(float(won[i]), 4),
-                         movement_share=round(float(desc[i, 0]), 4),
-                         ally_spread=round(float(desc[i, 1]), 4)))
-    atomic_write_csv(out / SEEDS_FILE, SEEDS_COLUMNS, rows)  # last: marks the run complete
+        values = (i, seed_file(i), target, "" if spread_target is None else spread_target,
+                  round(float(won[i]), 4), round(float(desc[i, 0]), 4),
+                  round(float(desc[i, 1]), 4))
+        rows.append(dict(zip(columns, values)))
+    atomic_write_csv(out / SEEDS_FILE, columns, rows)  # last: marks the run complete
     return rows
