@@ -88,3 +88,6 @@ def test_grow_takes_the_descriptors_too_and_refuses_unknown_ones(tmp_path):
     assert result.exit_code == 2, result.output
     assert "unknown descriptor 'bogus'" in " ".join(result.output.split())
     assert not (tmp_path / "g").exists()
+    result = invoke("grow", "--aim-high", "melee_flank", "--out", tmp_path / "g")
+    assert result.exit_code == 2 and "must be one of the run's descriptors" in result.output
+    assert not (tmp_path / "g").exists()

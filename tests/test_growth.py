@@ -83,6 +83,24 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     assert choose_targets([team(0, 42, 0.5)], {}, 8, 0.8, 2, 3.0) == []  # nothing strong
 
 
+def test_aiming_high_on_a_descriptor_takes_the_cells_furthest_along_it_first():
+    placed = [team(0, 42, 0.95), team(1, 43, 0.9)]
+    plain = [t.cell for t in choose_targets(placed, {}, 20, 0.8, 2, reach=1.0)]
+    rows = [t.cell for t in choose_targets(placed, {}, 20, 0.8, 2, reach=1.0, aim_high=1)]
+    cols = [t.cell for t in choose_targets(placed, {}, 20, 0.8, 2, reach=1.0, aim_high=0)]
+    assert sorted(rows) == sorted(cols) == sorted(plain)  # the same cells, in another order
+    # Row 5 first: 52 is along an axis from its best start (42, the stronger), 51, 53 and 54
+    # diagonal, 51 and 53 from the stronger start.
+    assert rows[:4] == [52, 51, 53, 54]
+    assert [c // 10 for c in rows] == sorted((c // 10 for c in rows), reverse=True)
+    assert cols[:3] == [44, 34, 54] and [c % 10 for c in cols] == sorted(
+        (c % 10 for c in cols), reverse=True)
+    # Fewer attempts still come first: a high cell tried once waits for the untried ones.
+    retried = [t.cell for t in choose_targets(placed, {52: 1, 53: 1}, 20, 0.8, 2, 1.0,
+                                              aim_high=1)]
+    assert retried[:2] == [51, 54] and retried[-2:] == [52, 53]
+
+
 def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_targets():
     placed = [
         team(0, 42, 0.95),  # strong

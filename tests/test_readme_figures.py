@@ -5,6 +5,7 @@ with the summary `qd reevaluate` prints, so that the manual and the tool cannot 
 from pathlib import Path
 
 from playstyle_eval.reevaluate import read_reevaluation
+from playstyle_eval.styles import NAMED_STYLES, style_teams
 from playstyle_eval.summary import summarize_repertoire
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,3 +32,18 @@ def test_the_readme_states_the_demos_own_counts():
     repertoire = _words(ROOT / "docs" / "repertoire.md")
     assert (f"**{len(s.strong_cells)}** ({len(s.stored_strong_cells)}) / {len(s.columns)} / "
             f"{len(s.rows)} / {len(s.tag_sets)}" in repertoire)
+
+
+def test_the_descriptors_page_states_the_flank_presets_own_figures():
+    """docs/descriptors.md's row for `qd run --preset flank`, from the re-evaluation table
+    that run wrote (bench/results/flank_reevaluation.csv)."""
+    table = read_reevaluation(ROOT / "bench" / "results" / "flank_reevaluation.csv")
+    assert list(table.columns[2:4]) == ["stored_movement_share", "stored_melee_flank"]
+    s = summarize_repertoire(table)
+    page = _words(ROOT / "docs" / "descriptors.md")
+    assert (f"**{len(s.strong_cells)}** ({len(s.stored_strong_cells)}) / {len(s.columns)} / "
+            f"{len(s.rows)} / **{len(s.tag_sets)}**" in page)
+    flank = style_teams(table, 0.5)[NAMED_STYLES.index("flanking_melee")]
+    assert flank.shown and flank.win_rate >= 0.8
+    assert (f"**{flank.win_rate_text()}**, fires in {100 * flank.share:.0f} % (cell "
+            f"{flank.cell}, plays in {flank.played_cell})" in page)

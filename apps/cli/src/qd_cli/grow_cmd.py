@@ -41,6 +41,9 @@ class GrowOptions:
         help=("Also aim at every cell whose own team wins at least this share of its placement "
               "battles but is not strong, by training that team toward its own cell "
               "(0: only cells next to strong ones)."))]
+    aim_high = Annotated[str, typer.Option(
+        help=("One of --descriptors: aim at the cells highest on it first, to grow toward a "
+              "style (for example melee_flank; empty: the whole frontier alike)."))]
     placement_envs = Annotated[int, typer.Option(
         help="Fresh envs each team is placed on per round.")]
     strong_win_rate = Annotated[float, typer.Option(
@@ -70,6 +73,7 @@ def grow(
     iterations: GrowOptions.iterations = _D.evolve_iterations,
     path_snapshots: GrowOptions.path_snapshots = _D.path_snapshots,
     consolidate_from: GrowOptions.consolidate_from = _D.consolidate_from,
+    aim_high: GrowOptions.aim_high = _D.aim_high,
     placement_envs: GrowOptions.placement_envs = _D.placement_envs,
     strong_win_rate: GrowOptions.strong_win_rate = _D.strong_win_rate,
     reach: GrowOptions.reach = _D.reach,
@@ -101,6 +105,7 @@ def grow(
                       f"and {cfg.evolve_iterations} MAP-Elites iterations"
                       + (f", budget {cfg.budget_minutes:g} min" if cfg.budget_minutes else "")
                       + f", over {describe(cfg.evolve.descriptors)}"
+                      + (f", aiming high on {cfg.aim_high}" if cfg.aim_high else "")
                       + f"; writing to {out}")
     summary = _grow_with_progress(cfg, out, resume is not None)
     console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "
@@ -121,7 +126,8 @@ def _new_config(o: dict) -> GrowthConfig:
             evolve=replace(_D.evolve, descriptors=parse_descriptors(o["descriptors"])),
             seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
-                                 "path_snapshots", "consolidate_from", "placement_envs",
+                                 "path_snapshots", "consolidate_from", "aim_high",
+                                 "placement_envs",
                                  "strong_win_rate", "reach", "max_attempts", "seed")})
         cfg.validate()
         starting_teams(cfg.init_policies)  # a clear error before the directory is made

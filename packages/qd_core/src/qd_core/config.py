@@ -322,6 +322,10 @@ class GrowthConfig:
     # own cell (qd_core.growth.choose_targets); such targets alternate with the neighbour
     # ones.
     consolidate_from: float = 0.0
+    # A descriptor of the run's grid, or "": candidate cells higher on it are aimed at first
+    # (after fewer attempts), so that growth heads for a style, such as a melee flank, rather
+    # than around the whole frontier (qd_core.growth.choose_targets).
+    aim_high: str = ""
     placement_envs: int = 128
     strong_win_rate: float = STRONG_WIN_RATE
     seed: int = 0
@@ -347,6 +351,10 @@ class GrowthConfig:
         if not 0 <= self.consolidate_from <= 1:
             raise ValueError(f"consolidate_from is a win rate in [0, 1] (0: off), got "
                              f"{self.consolidate_from}")
+        names = [d.name for d in self.evolve.descriptors]
+        if self.aim_high and self.aim_high not in names:
+            raise ValueError(f"aim_high must be one of the run's descriptors ({', '.join(names)})"
+                             f" or empty, got {self.aim_high!r}")
         if not 0 <= self.strong_win_rate <= 1:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
@@ -382,6 +390,7 @@ class GrowthConfig:
             raise ValueError(f"unknown growth settings: {sorted(unknown)}")
         d.setdefault("path_snapshots", 0)  # a run recorded without the setting took none
         d.setdefault("consolidate_from", 0.0)  # ... and aimed at no team's own cell
+        d.setdefault("aim_high", "")  # ... and at the whole frontier
         seeds = dict(d.pop("seeds"))
         seeds["train"] = PretrainConfig.from_dict(seeds["train"])
         return cls(seeds=SeedsConfig(**seeds), evolve=EvolveConfig.from_dict(d.pop("evolve")),

@@ -207,7 +207,8 @@ DESCRIPTORS: dict[str, Descriptor] = {d.name: d for d in (
                "mean pairwise distance between the alive allies", shaped_after=True),
     # The default ranges cover the bundled 2s3z teams and room beyond them: over the 50 of
     # builtin:2s3z_seeds and builtin:2s3z (bench/descriptor_ranges.py) melee depth runs
-    # from -3.4 to -0.1, front lead from 1.4 to 6.5, front damage share from 0.19 to 0.53.
+    # from -3.4 to -0.1, front lead from 1.4 to 6.5, front damage share from 0.19 to 0.53,
+    # melee flank from 0.01 to 0.19, lead damage share from 0.07 to 0.42.
     Descriptor("melee_depth", "melee depth", -4.0, 2.0, _melee_depth,
                "how far the deepest melee ally stands past the enemy centroid",
                shaped_after=True),
@@ -216,7 +217,7 @@ DESCRIPTORS: dict[str, Descriptor] = {d.name: d for d in (
                shaped_after=True),
     Descriptor("front_damage_share", "front damage share", 0.0, 1.0, _front_damage_share,
                "share of the allies' damage taken by the foremost ally"),
-    Descriptor("melee_flank", "melee flank", 0.0, 0.5, _melee_flank,
+    Descriptor("melee_flank", "melee flank", 0.0, 0.3, _melee_flank,
                "share of the fighting steps on which a melee ally flanks the enemy",
                shaped_after=True),
     Descriptor("lead_damage_share", "lead damage share", 0.0, 1.0, _lead_damage_share,

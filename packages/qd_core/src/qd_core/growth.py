@@ -151,13 +151,17 @@ def _rank(team: PlacedTeam) -> tuple:
 def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count: int,
                    strong_win_rate: float, max_attempts: int, reach: float,
                    grid_shape: tuple[int, int] = GRID_SHAPE,
-                   consolidate_from: float = 0.0) -> list[Target]:
+                   consolidate_from: float = 0.0, aim_high: Optional[int] = None
+                   ) -> list[Target]:
     """The round's targets (module docstring, step 2), at most `count`.
 
     With `consolidate_from` > 0, a cell whose own team wins at least that often (and less
     than `strong_win_rate`) is aimed at from that team (AIM_OWN_CELL) rather than from a
     neighbour; such cells are ranked by attempts, then the stronger team, and the round
-    takes them and the neighbour targets alternately, an own-cell target first."""
+    takes them and the neighbour targets alternately, an own-cell target first.
+
+    With `aim_high` (0: the first descriptor, the grid's columns; 1: the second, its rows),
+    cells further along that descriptor come first among those tried as often."""
     view = played_view(placed)
     strong = {c: t for c, t in view.items() if t.win_rate >= strong_win_rate}
     open_cells = {c for c in range(grid_shape[0] * grid_shape[1])
@@ -172,11 +176,16 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
                 continue
             if n not in options or _rank(team) < _rank(options[n][1]):
                 options[n] = (diagonal, team)
+    cols = grid_shape[1]
+    # 0 for every cell without aim_high, else minus the cell's bin on that descriptor.
+    height = (lambda c: 0) if aim_high is None else (
+        lambda c: -(c % cols if aim_high == 0 else c // cols))
     by_neighbour = [(cell, start, AIM_NEIGHBOUR) for cell, (_, start) in sorted(
-        options.items(), key=lambda kv: (attempts.get(kv[0], 0), kv[1][0],
+        options.items(), key=lambda kv: (attempts.get(kv[0], 0), height(kv[0]), kv[1][0],
                                          *_strength(kv[1][1]), kv[0]))]
     by_own = [(cell, start, AIM_OWN_CELL) for cell, start in sorted(
-        own.items(), key=lambda kv: (attempts.get(kv[0], 0), *_strength(kv[1]), kv[0]))]
+        own.items(), key=lambda kv: (attempts.get(kv[0], 0), height(kv[0]),
+                                     *_strength(kv[1]), kv[0]))]
     chosen = [x for pair in zip(by_own, by_neighbour) for x in pair]
     shorter = min(len(by_own), len(by_neighbour))
     chosen += by_own[shorter:] + by_neighbour[shorter:]
@@ -445,7 +454,9 @@ class _Growth:
                              cfg.placement_envs, placement_key(cfg.seed, r), self.descriptors)
         targets = choose_targets(placed, _attempts(self.out, r), cfg.seeds_per_round,
                                  cfg.strong_win_rate, cfg.max_attempts, cfg.reach,
-                                 consolidate_from=cfg.consolidate_from)
+                                 consolidate_from=cfg.consolidate_from,
+                                 aim_high=self.names.index(cfg.aim_high) if cfg.aim_high
+                                 else None)
         atomic_write_csv(rdir / PLACEMENT_FILE, placement_columns(self.names),
                          [p.row(self.names) for p in placed])
         atomic_write_csv(rdir / TARGETS_FILE, target_columns(self.names), [dict(

@@ -9,7 +9,10 @@ target, measured per step as the descriptors measure a whole episode:
             - spread_weight * |mean pairwise distance of the alive allies / 8 - spread_target|
 
 The spread term is off unless a seed has a spread target. It is measured after the step, so
-that the step's moves are what it rewards. Short runs of it (2e5 steps, weights 0.05 to 0.25)
+that the step's moves are what it rewards. These are the terms for the thesis' two
+descriptors; a seeds config over others (`SeedsConfig.descriptors`, growth's run
+descriptors) pulls the same way toward its two, each step's value read by the descriptor's
+own measure and mapped by its range (qd_core.descriptors.step_terms). Short runs of it (2e5 steps, weights 0.05 to 0.25)
 lowered the win rate without moving the spread; what longer runs do is in docs/repertoire.md.
 
 The QD emitter's aimed offspring (qd_core.aiming) get the same bonus on replayed episodes,
