@@ -31,6 +31,18 @@ def team(i, played, win, fitness=None, stored=-1, share=None, spread=None):
                        float(centre[1] if spread is None else spread)))
 
 
+def test_a_directory_of_starting_teams_gives_its_first_file_to_the_seeds_run():
+    """`qd grow --init-policy DIR` (a `qd seeds` or `qd export-elite --strong` directory):
+    each round's seeds run loads one checkpoint for its sizes, the directory's first."""
+    from qd_core.growth import first_policy
+
+    assert first_policy("builtin:2s3z") == "builtin:2s3z"
+    first = first_policy("builtin:2s3z_seeds")
+    assert first.endswith("seed_0.safetensors")
+    assert load_policy_checkpoint(first).network == load_policy_checkpoint(
+        "builtin:2s3z").network
+
+
 def test_neighbours_stay_inside_the_grid_and_mark_diagonals():
     assert sorted(neighbours(0)) == [(1, False), (10, False), (11, True)]
     assert len(neighbours(55)) == 8 and sum(d for _, d in neighbours(55)) == 4

@@ -387,6 +387,15 @@ def _longest_round(state: dict) -> float:
     return max((b - a for a, b in zip([0.0, *ends], ends)), default=0.0)
 
 
+def first_policy(ref: str) -> str:
+    """`ref` if it names one checkpoint, else the first checkpoint of the directory it names:
+    a round's seeds take their sizes from it (each starts from its own team), and a seeds run
+    loads one file."""
+    from qmix_rl.checkpoint import policy_files, resolve_policy_path
+
+    return str(ref) if not resolve_policy_path(ref).is_dir() else str(policy_files(ref)[0])
+
+
 def starting_teams(refs: Sequence[str]):
     """The starting teams of `refs` (files, builtin:<name>, run directories), their network
     sizes, labels and scenario (the first team's; every other must share it). Raises
@@ -482,7 +491,7 @@ class _Growth:
         self.report(r, "shape", f"training {len(rows)} seeds, "
                                 f"{cfg.seeds.train.total_steps:,} env steps each")
         seeds_cfg = replace(
-            cfg.seeds, init_policy=cfg.init_policies[0],
+            cfg.seeds, init_policy=first_policy(cfg.init_policies[0]),
             targets=tuple(float(x[f"target_{self.names[0]}"]) for x in rows),
             spread_targets=tuple(float(x[f"target_{self.names[1]}"]) for x in rows),
             descriptors=self.descriptors,
