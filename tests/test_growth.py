@@ -11,8 +11,9 @@ import pytest
 from conftest import TINY_NET, tiny_config
 from qd_core.config import EmitterConfig, EvolveConfig, GrowthConfig
 from qd_core.growth import (
-    GROW_STATE_FILE, LINEAGE_FILE, PLACEMENT_COLUMNS, PLACEMENT_FILE, SEED_PLACEMENT_FILE,
-    TARGETS_FILE, PlacedTeam, _round_population, choose_targets, neighbours, played_view,
+    GROW_STATE_FILE, LINEAGE_FILE, PLACEMENT_FILE, SEED_PLACEMENT_FILE,
+    TARGETS_FILE, PlacedTeam, _round_population, choose_targets, neighbours, placement_columns,
+    played_view,
     round_dir,
     run_growth,
 )
@@ -158,9 +159,9 @@ def test_a_round_starts_from_one_team_per_played_cell_seeds_included(tmp_path):
     labels = [f"t{i}" for i in range(3)] + [f"s{i}" for i in range(3)]
     seeds = [replace(s, label=f"s{i}") for i, s in enumerate(seeds)]
     names = ["movement_share", "ally_spread"]
-    atomic_write_csv(tmp_path / PLACEMENT_FILE, PLACEMENT_COLUMNS,
+    atomic_write_csv(tmp_path / PLACEMENT_FILE, placement_columns(names),
                      [t.row(names) for t in teams])
-    atomic_write_csv(tmp_path / SEED_PLACEMENT_FILE, PLACEMENT_COLUMNS,
+    atomic_write_csv(tmp_path / SEED_PLACEMENT_FILE, placement_columns(names),
                      [t.row(names) for t in seeds])
     params = [f"params of {x}" for x in labels]
     population, kept = _round_population(tmp_path, params, labels, names)

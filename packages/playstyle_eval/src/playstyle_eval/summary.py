@@ -102,14 +102,11 @@ def summary_axes(names) -> tuple[str, str]:
 def win_rate_heatmap_png(table: pd.DataFrame, title: str) -> bytes:
     """The re-evaluated win rate per cell where the teams play (`played_repertoire`) as a
     PNG; cells where no re-evaluated team plays stay grey."""
-    from qd_core.plots import THESIS_AXES, figure_png, grid_figure
+    from qd_core.plots import figure_png, grid_figure, named_axes
 
     values = np.full(GRID_SHAPE[0] * GRID_SHAPE[1], np.nan)
     for r in played_repertoire(table).to_dict("records"):
         values[int(r["played_cell"])] = 100 * float(r["win_rate"])
-    names = table_descriptors(table)
-    axes = THESIS_AXES if len(names) != 2 or names == ["movement_share", "ally_spread"] else tuple(
-        descriptor_label(n) for n in names)
     return figure_png(grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
                                   colorbar_label="re-evaluated win rate (%)", dark_below=70.0,
-                                  axes=axes))
+                                  axes=named_axes(table_descriptors(table))))

@@ -97,8 +97,8 @@ class SeedsConfig:
                     f"{len(self.spread_targets)} spread targets for {len(self.targets)} seeds")
             for t in self.spread_targets:
                 if not 0.0 <= t <= 1.0:
-                    raise ValueError(f"a spread target is {'an' if second[0] in 'aeiou' else 'a'} "
-                                 f"{second} in [0, 1], got {t}")
+                    raise ValueError(f"a spread target is a value of {second} in [0, 1], "
+                                     f"got {t}")
             if not self.spread_weight > 0:
                 raise ValueError(
                     f"the spread shaping weight must be positive, got {self.spread_weight}")
@@ -336,6 +336,8 @@ class GrowthConfig:
         object.__setattr__(self, "init_policies", tuple(self.init_policies))
 
     def validate(self) -> None:
+        from qd_core.descriptors import check_descriptors
+
         if not self.init_policies:
             raise ValueError("give at least one starting team (--init-policy)")
         for name in ("rounds", "seeds_per_round", "max_attempts", "placement_envs",
@@ -359,8 +361,6 @@ class GrowthConfig:
             raise ValueError(f"strong_win_rate is a win rate in [0, 1], got "
                              f"{self.strong_win_rate}")
         self.seeds.train.validate()
-        from qd_core.descriptors import check_descriptors
-
         check_descriptors(self.evolve.descriptors)
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
             raise ValueError("the shaping weights must be positive")

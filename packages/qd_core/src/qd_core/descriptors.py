@@ -230,6 +230,13 @@ class UnknownDescriptorError(ValueError):
     """A descriptor name that is not in the registry, or a bad range."""
 
 
+def _known(name: str) -> Descriptor:
+    if name not in DESCRIPTORS:
+        raise UnknownDescriptorError(
+            f"unknown descriptor {name!r}; known descriptors are: " + ", ".join(DESCRIPTORS))
+    return DESCRIPTORS[name]
+
+
 def check_descriptors(specs: Sequence[DescriptorSpec]) -> None:
     if len(specs) != 2:
         raise UnknownDescriptorError(
@@ -238,10 +245,7 @@ def check_descriptors(specs: Sequence[DescriptorSpec]) -> None:
     if names[0] == names[1]:
         raise UnknownDescriptorError(f"give two different descriptors, got {names[0]} twice")
     for s in specs:
-        if s.name not in DESCRIPTORS:
-            raise UnknownDescriptorError(
-                f"unknown descriptor {s.name!r}; known descriptors are: "
-                + ", ".join(DESCRIPTORS))
+        _known(s.name)
         if not s.low < s.high:
             raise UnknownDescriptorError(
                 f"the range of {s.name} must have low < high, got {s.low:g} to {s.high:g}")
@@ -252,10 +256,7 @@ def parse_descriptors(text: str) -> tuple[DescriptorSpec, ...]:
     specs = []
     for part in (p.strip() for p in text.split(",")):
         name, *bounds = part.split(":")
-        if name not in DESCRIPTORS:
-            raise UnknownDescriptorError(
-                f"unknown descriptor {name!r}; known descriptors are: " + ", ".join(DESCRIPTORS))
-        d = DESCRIPTORS[name]
+        d = _known(name)
         if not bounds:
             specs.append(DescriptorSpec(name, d.default_low, d.default_high))
             continue
@@ -297,12 +298,28 @@ def episode_measures(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> 
     types = unit_types_of(smax)
 
     def measure(before, actions, after, start, t):
-        v = StepView(before.unit_positions, before.unit_alive, before.unit_health,
-                     before.unit_types, actions, after.unit_alive, after.unit_health,
-                     start.unit_positions, start.unit_alive, t, num_allies, types)
-        return tuple(tuple(jnp.asarray(x, jnp.float32) for x in m(v)) for m in measures)
+        v = _view(before, actions, after, start, t, num_allies, types)
+        return tuple(_as_sums(m(v)) for m in measures)
 
     return measure
+
+
+def _view(at, actions, after, start, t, num_allies: int, types: UnitTypes) -> StepView:
+    """The StepView of SMAX unit states: `at` the units the measure reads as the step's,
+    `after` those after the step, `start` those at the episode's start."""
+    return StepView(at.unit_positions, at.unit_alive, at.unit_health, at.unit_types, actions,
+                    after.unit_alive, after.unit_health, start.unit_positions,
+                    start.unit_alive, t, num_allies, types)
+
+
+def _as_sums(pair) -> tuple[jax.Array, jax.Array]:
+    num, den = pair
+    return jnp.asarray(num, jnp.float32), jnp.asarray(den, jnp.float32)
+
+
+def _ratio(num, den, spec: DescriptorSpec) -> jax.Array:
+    """num / den mapped by the spec's range, not clipped (0 / 0 maps `low`)."""
+    return (num / jnp.where(den > 0, den, 1.0) - spec.low) / (spec.high - spec.low)
 
 
 def step_terms(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callable:
@@ -317,13 +334,10 @@ def step_terms(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callab
     def terms(before, actions, after, start, t):
         out = []
         for d, s in zip(chosen, specs):
-            at = after if d.shaped_after else before
-            v = StepView(at.unit_positions, at.unit_alive, at.unit_health, at.unit_types,
-                         actions, after.unit_alive, after.unit_health, start.unit_positions,
-                         start.unit_alive, t + 1 if d.shaped_after else t, num_allies, types)
-            num, den = (jnp.asarray(x, jnp.float32) for x in d.measure(v))
-            value = num / jnp.where(den > 0, den, 1.0)
-            out.append(((value - s.low) / (s.high - s.low), den > 0))
+            v = (_view(after, actions, after, start, t + 1, num_allies, types) if d.shaped_after
+                 else _view(before, actions, after, start, t, num_allies, types))
+            num, den = _as_sums(d.measure(v))
+            out.append((_ratio(num, den, s), den > 0))
         return tuple(out)
 
     return terms
@@ -335,9 +349,7 @@ def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
     out = []
     for (num, den), s in zip(sums, specs):
         num, den = jnp.sum(num, axis=-1), jnp.sum(den, axis=-1)
-        value = num / jnp.where(den > 0, den, 1.0)
-        mapped = jnp.clip((value - s.low) / (s.high - s.low), 0.0, 1.0)
-        out.append(jnp.where(den > 0, mapped, 0.0))
+        out.append(jnp.where(den > 0, jnp.clip(_ratio(num, den, s), 0.0, 1.0), 0.0))
     return jnp.stack(out, axis=-1)
 
 

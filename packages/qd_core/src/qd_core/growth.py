@@ -97,9 +97,9 @@ class PlacedTeam:
 
     def row(self, names: Sequence[str]) -> dict:
         """Its row of placement.csv, whose descriptor columns are named `names`."""
-        return dict(team=self.team, label=self.label, stored_cell=self.stored_cell,
-                    played_cell=self.played_cell, win_rate=self.win_rate, fitness=self.fitness,
-                    **dict(zip(names, self.descriptor)))
+        return dict(zip(placement_columns(names), (
+            self.team, self.label, self.stored_cell, self.played_cell, self.win_rate,
+            self.fitness, *self.descriptor)))
 
 
 # A target is reached either from a strong neighbour, which the shaping moves a cell, or,
@@ -304,19 +304,15 @@ def _read_population(rdir: Path) -> tuple[list[TeamParams], list[str]]:
     return [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(labels))], labels
 
 
-# The descriptor columns are named after the run's descriptors (these: the thesis' two).
-PLACEMENT_COLUMNS = ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness",
-                     "movement_share", "ally_spread")
-TARGET_COLUMNS = ("seed", "target_cell", "attempt", "start", "start_played_cell",
-                  "start_win_rate", "target_movement_share", "target_ally_spread", "aim")
-
-
+# placement.csv's and targets.csv's columns, with the descriptor columns named after the
+# run's descriptors `names`.
 def placement_columns(names: Sequence[str]) -> tuple[str, ...]:
-    return (*PLACEMENT_COLUMNS[:6], *names)
+    return ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness", *names)
 
 
 def target_columns(names: Sequence[str]) -> tuple[str, ...]:
-    return (*TARGET_COLUMNS[:6], *(f"target_{n}" for n in names), TARGET_COLUMNS[-1])
+    return ("seed", "target_cell", "attempt", "start", "start_played_cell", "start_win_rate",
+            *(f"target_{n}" for n in names), "aim")
 
 
 def _attempts(out: Path, r: int) -> dict[int, int]:

@@ -90,6 +90,18 @@ def grid_axes(specs) -> tuple[str, str]:
     return x, y
 
 
+def named_axes(names) -> tuple[str, str]:
+    """The axis titles of a grid whose descriptors are known by name only (a re-evaluation
+    table's); the thesis' titles for its two, or for a table that names none."""
+    from qd_core.config import DEFAULT_DESCRIPTORS
+    from qd_core.descriptors import descriptor_label
+
+    if len(names) != 2 or list(names) == [d.name for d in DEFAULT_DESCRIPTORS]:
+        return THESIS_AXES
+    x, y = (descriptor_label(n) for n in names)
+    return x, y
+
+
 def plot_curves(path: Path, rows: list[dict], title: str) -> None:
     plt = pyplot()
     steps = [r["env_steps"] for r in rows]

@@ -270,12 +270,9 @@ def _seed_programs(cfg: SeedsConfig) -> tuple[TeamEnv, SeedTrainer]:
 
 SEEDS_FILE = "seeds.csv"
 SEEDS_CONFIG_FILE = "config.json"
-SEEDS_COLUMNS = ("seed", "file", "target_movement_share", "target_ally_spread", "test_win_rate",
-                 "movement_share", "ally_spread")
-
-
 def seeds_columns(descriptors: Sequence[DescriptorSpec]) -> tuple[str, ...]:
-    """seeds.csv's columns: SEEDS_COLUMNS with the run's descriptors' names."""
+    """seeds.csv's columns, named after the run's descriptors (by default target_movement_share,
+    target_ally_spread, movement_share, ally_spread)."""
     first, second = (d.name for d in descriptors)
     return ("seed", "file", f"target_{first}", f"target_{second}", "test_win_rate", first,
             second)
