@@ -131,7 +131,61 @@ def test_stored_episodes_give_the_terms_the_env_measures(team_env, tiny_nets):
     assert (bonus[~valid] == 0).all() and (~valid).any()  # padding after an episode: nothing
 
 
-def test_targets_survive_the_batched_auto_reset(shaped_env):
+FLANK_GRID = (DescriptorSpec("movement_share", 0.0, 1.0), DescriptorSpec("melee_flank", 0.0, 0.3))
+
+
+@pytest.fixture(scope="module")
+def episode_env():
+    return ShapedTeamEnv("2s3z", FLANK_GRID, shaping="episode")
+
+
+def test_episode_shaping_of_a_hand_made_step(episode_env):
+    """The bonus is how much the step brings the episode's running movement share toward the
+    target: from 1 move in 4 actions (share 0.25, target 0.5: |1 - 0.5 x 4| = 1), two moves
+    and one attack make 3 in 7 (|3 - 3.5| = 0.5), so the bonus is +weight x 0.5."""
+    _, _, _, state = episode_env.reset(jax.random.PRNGKey(0))
+    smax = state.smax
+    n = episode_env.num_agents
+    alive = smax.state.unit_alive.at[:n].set(jnp.array([True, True, True, True, False]))
+    smax = smax.replace(state=smax.state.replace(unit_alive=alive))
+    state = _shaped(episode_env, state._replace(smax=smax, sums=jnp.array([[1., 4.], [0., 0.]])),
+                    0.5, 0.3)
+    actions = jnp.array([0, 2, STOP_ACTION, FIRST_ATTACK_ACTION, 1])
+    np.testing.assert_allclose(float(episode_env.bonus(state, actions, smax)), 0.3 * 0.5,
+                               rtol=1e-5)
+    # The same step toward a share of 0.1 (|1 - 0.4| = 0.6 -> |3 - 0.7| = 2.3) is penalised.
+    np.testing.assert_allclose(float(episode_env.bonus(state._replace(target=jnp.float32(0.1)),
+                                                       actions, smax)),
+                               -0.3 * (2.3 - 0.6), rtol=1e-5)
+
+
+def test_episode_shaping_adds_up_to_the_episodes_distance_from_its_targets(episode_env):
+    """Over a whole episode of random play the bonuses telescope: their sum is -weight x
+    |numerator - raw target x denominator| / range per descriptor, on the episode's sums."""
+    _, _, avail, state = episode_env.reset(jax.random.PRNGKey(4))
+    state = _shaped(episode_env, state, 0.4, 0.5, 0.6, 0.7)
+    step = jax.jit(lambda k, s, a: episode_env.step(k, s, a, False))
+    bonus = jax.jit(episode_env.bonus)
+    total, key = 0.0, jax.random.PRNGKey(5)
+    for _ in range(200):
+        key, k_act, k_env = jax.random.split(key, 3)
+        actions = jax.random.categorical(k_act, jnp.where(avail, 0.0, -1e10))
+        _, _, avail, new, _, done = step(k_env, state, actions)
+        total += float(bonus(state, actions, new.smax))
+        state = new
+        if bool(done):
+            break
+    assert bool(done), "the episode did not end"
+    sums = np.asarray(state.sums, np.float64)
+    assert (sums[:, 1] > 0).all()  # both descriptors measured something
+    expected = -0.5 * abs(sums[0, 0] - 0.4 * sums[0, 1]) - 0.7 * abs(
+        sums[1, 0] - 0.6 * 0.3 * sums[1, 1]) / 0.3
+    np.testing.assert_allclose(total, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_targets_survive_the_batched_auto_reset(episode_env):
+    """... and a fresh episode starts its running sums from zero."""
+    shaped_env = episode_env
     envs = 4
     _, _, avail, states = jax.vmap(shaped_env.reset)(jax.random.split(jax.random.PRNGKey(1), envs))
     targets = jnp.linspace(0, 1, envs)
@@ -145,6 +199,8 @@ def test_targets_survive_the_batched_auto_reset(shaped_env):
         actions = jax.random.categorical(k_act, jnp.where(avail, 0.0, -1e10))
         _, _, avail, states, reward, done = step(jax.random.split(k_env, envs), states, actions)
         ended |= np.asarray(done)
+        sums = np.asarray(states.sums)
+        assert (sums[np.asarray(done)] == 0).all() and (sums[~np.asarray(done), :, 1] > 0).all()
         np.testing.assert_array_equal(np.asarray(states.target), np.asarray(targets))
         np.testing.assert_array_equal(np.asarray(states.spread_target),
                                       np.asarray(targets[::-1]))

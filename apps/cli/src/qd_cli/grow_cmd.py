@@ -55,6 +55,10 @@ class GrowOptions:
     descriptors = Annotated[str, typer.Option(
         help=("The grid's two axes, name[:low:high] each (as qd evolve's): the cells growth "
               "aims at and shapes its seeds toward (docs/descriptors.md)."))]
+    shaping = Annotated[str, typer.Option(
+        help=("How a seed's bonus measures its distance to its target: 'step' (each step's "
+              "value) or 'episode' (the episode's running value; for a descriptor that is 0 "
+              "or 1 on each step, such as melee_flank). See docs/repertoire.md."))]
     seed = Annotated[int, typer.Option(
         help="PRNG seed: same seed and options, same files.")]
     out = RunDirOption
@@ -79,6 +83,7 @@ def grow(
     reach: GrowOptions.reach = _D.reach,
     max_attempts: GrowOptions.max_attempts = _D.max_attempts,
     descriptors: GrowOptions.descriptors = DEFAULT_DESCRIPTOR_TEXT,
+    shaping: GrowOptions.shaping = _D.seeds.shaping,
     seed: GrowOptions.seed = _D.seed,
     out: GrowOptions.out = Path("runs/grow"),
     overwrite: GrowOptions.overwrite = False,
@@ -106,6 +111,7 @@ def grow(
                       + (f", budget {cfg.budget_minutes:g} min" if cfg.budget_minutes else "")
                       + f", over {describe(cfg.evolve.descriptors)}"
                       + (f", aiming high on {cfg.aim_high}" if cfg.aim_high else "")
+                      + f", {cfg.seeds.shaping} shaping"
                       + f"; writing to {out}")
     summary = _grow_with_progress(cfg, out, resume is not None)
     console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "
@@ -124,7 +130,7 @@ def _new_config(o: dict) -> GrowthConfig:
         cfg = _D.with_options(
             init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
             evolve=replace(_D.evolve, descriptors=parse_descriptors(o["descriptors"])),
-            seed_steps=parse_count(o["seed_steps"], "--seed-steps"),
+            seed_steps=parse_count(o["seed_steps"], "--seed-steps"), shaping=o["shaping"],
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
                                  "path_snapshots", "consolidate_from", "aim_high",
                                  "placement_envs",

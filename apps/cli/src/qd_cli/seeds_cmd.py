@@ -15,7 +15,7 @@ from qd_cli.common import (
     prepare_out_dir,
     progress_bar, user_errors,
 )
-from qd_core.config import SeedsConfig, seed_pretrain_defaults
+from qd_core.config import DEFAULT_DESCRIPTOR_TEXT, SeedsConfig, seed_pretrain_defaults
 
 # Defaults live in the config dataclasses; the options only show them.
 _SEEDS, _TRAIN = SeedsConfig(), seed_pretrain_defaults()
@@ -29,16 +29,23 @@ class SeedsOptions:
         help=("The strong team every seed starts from (checkpoint path or builtin:<scenario>); "
               "its network sizes are kept."))]
     target = Annotated[List[float], typer.Option(
-        help="A target movement share in [0, 1] for one seed; repeatable. Default: "
-                 + ", ".join(f"{t:g}" for t in _SEEDS.targets) + ".")]
+        help="A target of the first descriptor (movement share) in [0, 1] for one seed; "
+             "repeatable. Default: " + ", ".join(f"{t:g}" for t in _SEEDS.targets) + ".")]
     weight = Annotated[float, typer.Option(
         help="Per-step shaping weight: reward - weight x |movement share - target|.")]
     spread_target = Annotated[List[float], typer.Option(
-        help=("A target ally spread in [0, 1] for the seed of the same position; give one per "
-              "--target or none (no spread term)."))]
+        help=("A target of the second descriptor (ally spread) in [0, 1] for the seed of the "
+              "same position; give one per --target or none (no second term)."))]
     spread_weight = Annotated[float, typer.Option(
         help=("Per-step spread shaping weight: reward - spread_weight x |ally spread - spread "
               "target|."))]
+    descriptors = Annotated[str, typer.Option(
+        help=("The two descriptors the targets are of, name[:low:high] each (as qd evolve's); "
+              "each target is in the descriptor's range mapped to [0, 1] (docs/descriptors.md)."))]
+    shaping = Annotated[str, typer.Option(
+        help=("How the bonus measures the distance to a target: 'step' (each step's value) or "
+              "'episode' (the episode's running value; for a descriptor that is 0 or 1 on each "
+              "step, such as melee_flank)."))]
     total_steps = Annotated[str, typer.Option(
         help="Env steps per seed.")]
     num_envs = Annotated[int, typer.Option(
@@ -64,6 +71,8 @@ def seeds(
     weight: SeedsOptions.weight = _SEEDS.weight,
     spread_target: SeedsOptions.spread_target = [],
     spread_weight: SeedsOptions.spread_weight = _SEEDS.spread_weight,
+    descriptors: SeedsOptions.descriptors = DEFAULT_DESCRIPTOR_TEXT,
+    shaping: SeedsOptions.shaping = _SEEDS.shaping,
     total_steps: SeedsOptions.total_steps = format_count(_TRAIN.total_steps),
     num_envs: SeedsOptions.num_envs = _TRAIN.num_envs,
     gradient_steps: SeedsOptions.gradient_steps = _TRAIN.gradient_steps,
@@ -80,16 +89,18 @@ def seeds(
 
     Example: qd seeds --init-policy builtin:2s3z --target 0.05 --target 0.7 --out runs/seeds
     """
+    from qd_core.descriptors import UnknownDescriptorError, parse_descriptors
     from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
 
-    with user_errors(CheckpointError):
+    with user_errors(CheckpointError, UnknownDescriptorError):
         train = replace(_TRAIN, total_steps=parse_count(total_steps, "--total-steps"),
                         num_envs=num_envs, gradient_steps=gradient_steps,
                         learning_rate=learning_rate, buffer_size=buffer_size,
                         test_envs=test_envs, seed=seed)
         cfg = SeedsConfig(init_policy=init_policy, weight=weight, train=train,
                           targets=tuple(target) or _SEEDS.targets,
-                          spread_targets=tuple(spread_target), spread_weight=spread_weight)
+                          spread_targets=tuple(spread_target), spread_weight=spread_weight,
+                          descriptors=parse_descriptors(descriptors), shaping=shaping)
         cfg.validate()
         load_policy_checkpoint(init_policy)  # a clear error before the directory is made
     out = prepare_out_dir(out, overwrite)
@@ -100,7 +111,7 @@ def seeds(
                   f"writing to {out}")
     rows = _seeds_with_progress(cfg, out, per_seed * len(cfg.targets))
     for r in rows:
-        console.print(_seed_line(r))
+        console.print(_seed_line(r, cfg))
     console.print(f"done: {len(rows)} seeds in {out}; evolve from them with "
                   f"`qd evolve --seed-policy {out}`")
 
@@ -134,14 +145,19 @@ def _seeds_with_progress(cfg: SeedsConfig, out: Path, total: int) -> list[dict]:
                               f"same command again") from None
 
 
-def _seed_line(r: dict) -> str:
+def _seed_line(r: dict, cfg: SeedsConfig) -> str:
     import jax.numpy as jnp
 
     from qd_core.grid import cell_index
 
-    cell = int(cell_index(jnp.array([r["movement_share"], r["ally_spread"]])))
-    spread_goal = ("" if r["target_ally_spread"] == "" else
-                   f"target spread {r['target_ally_spread']:g} -> ")
-    return (f"seed {r['seed']}: target movement share {r['target_movement_share']:g} "
-            f"-> {r['movement_share']:.2f}, {spread_goal}spread {r['ally_spread']:.2f} (cell "
-            f"{cell}), test win rate {100 * r['test_win_rate']:.1f}%")
+    first, second = (d.name for d in cfg.descriptors)
+    cell = int(cell_index(jnp.array([r[first], r[second]])))
+    goal = r[f"target_{second}"]
+    second_goal = "" if goal == "" else f"target {_words(second)} {goal:g} -> "
+    return (f"seed {r['seed']}: target {_words(first)} {r[f'target_{first}']:g} -> "
+            f"{r[first]:.2f}, {second_goal}{_words(second)} {r[second]:.2f} (cell {cell}), "
+            f"test win rate {100 * r['test_win_rate']:.1f}%")
+
+
+def _words(name: str) -> str:
+    return name.replace("_", " ")

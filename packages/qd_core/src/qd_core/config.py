@@ -13,6 +13,11 @@ from qmix_rl.config import NetworkConfig, PretrainConfig, QmixLossConfig, check_
 # to pull in, and winning pulls back, so a seed lands between its target and its start.
 DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
+# How a seed's shaping bonus measures its distance to a target (qd_core.shaping): "step"
+# compares each step's value with the target, "episode" rewards each step by how much it
+# brings the episode's running value closer to it.
+SHAPINGS = ("step", "episode")
+
 
 @dataclass(frozen=True)
 class DescriptorSpec:
@@ -72,6 +77,7 @@ class SeedsConfig:
     # What `targets` and `spread_targets` aim at: the first and the second of these
     # descriptors, each target in its [0, 1] units (growth shapes toward its run's cells).
     descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
+    shaping: str = "step"  # one of SHAPINGS
 
     def __post_init__(self):  # JSON gives lists
         object.__setattr__(self, "targets", tuple(map(float, self.targets)))
@@ -90,6 +96,9 @@ class SeedsConfig:
                 raise ValueError(f"a target is a {first} in [0, 1], got {t}")
         if not self.weight > 0:
             raise ValueError(f"the shaping weight must be positive, got {self.weight}")
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"unknown shaping {self.shaping!r}; choose one of "
+                             + ", ".join(SHAPINGS))
         if self.spread_targets:
             if len(self.spread_targets) != len(self.targets):
                 raise ValueError(
@@ -364,6 +373,9 @@ class GrowthConfig:
         check_descriptors(self.evolve.descriptors)
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
             raise ValueError("the shaping weights must be positive")
+        if self.seeds.shaping not in SHAPINGS:
+            raise ValueError(f"unknown shaping {self.seeds.shaping!r}; choose one of "
+                             + ", ".join(SHAPINGS))
 
     def evolve_config(self, round_index: int, max_steps: int) -> EvolveConfig:
         """Round `round_index`'s MAP-Elites: `evolve_iterations` long, its own seed."""
@@ -371,12 +383,16 @@ class GrowthConfig:
         return replace(self.evolve, total_steps=self.evolve_iterations * per_iteration,
                        seed=self.seed * 1000 + round_index)
 
-    def with_options(self, seed_steps: int | None = None, **changes) -> "GrowthConfig":
-        """This config with fields replaced, and `seed_steps` as the shaping length."""
+    def with_options(self, seed_steps: int | None = None, shaping: str | None = None,
+                     **changes) -> "GrowthConfig":
+        """This config with fields replaced, `seed_steps` as the shaping length and
+        `shaping` as the seeds' shaping."""
         cfg = replace(self, **changes)
         if seed_steps is not None:
             cfg = replace(cfg, seeds=replace(cfg.seeds, train=replace(cfg.seeds.train,
                                                                       total_steps=seed_steps)))
+        if shaping is not None:
+            cfg = replace(cfg, seeds=replace(cfg.seeds, shaping=shaping))
         return cfg
 
     def to_dict(self) -> dict[str, Any]:

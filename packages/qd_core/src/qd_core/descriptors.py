@@ -317,30 +317,25 @@ def _as_sums(pair) -> tuple[jax.Array, jax.Array]:
     return jnp.asarray(num, jnp.float32), jnp.asarray(den, jnp.float32)
 
 
-def _ratio(num, den, spec: DescriptorSpec) -> jax.Array:
+def mapped_ratio(num, den, spec: DescriptorSpec) -> jax.Array:
     """num / den mapped by the spec's range, not clipped (0 / 0 maps `low`)."""
     return (num / jnp.where(den > 0, den, 1.0) - spec.low) / (spec.high - spec.low)
 
 
-def step_terms(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callable:
-    """What a shaping bonus reads of one env step, per descriptor of `specs`: (the step's
-    value mapped by the descriptor's range, not clipped, so that a team beyond the range
-    still feels the pull back; whether the step measured it at all). A function of (SMAX
-    unit states before and after the step, allies' actions, units at the episode's start,
-    step index); see `Descriptor.shaped_after`."""
+def step_sums(specs: Sequence[DescriptorSpec], smax, num_allies: int) -> Callable:
+    """What a shaping bonus reads of one env step, per descriptor of `specs`: the step's raw
+    (numerator, denominator). A function of (SMAX unit states before and after the step,
+    allies' actions, units at the episode's start, step index); see
+    `Descriptor.shaped_after`."""
     chosen = tuple(DESCRIPTORS[s.name] for s in specs)
     types = unit_types_of(smax)
 
-    def terms(before, actions, after, start, t):
-        out = []
-        for d, s in zip(chosen, specs):
-            v = (_view(after, actions, after, start, t + 1, num_allies, types) if d.shaped_after
-                 else _view(before, actions, after, start, t, num_allies, types))
-            num, den = _as_sums(d.measure(v))
-            out.append((_ratio(num, den, s), den > 0))
-        return tuple(out)
+    def sums(before, actions, after, start, t):
+        return tuple(_as_sums(d.measure(
+            _view(after, actions, after, start, t + 1, num_allies, types) if d.shaped_after
+            else _view(before, actions, after, start, t, num_allies, types))) for d in chosen)
 
-    return terms
+    return sums
 
 
 def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
@@ -349,10 +344,10 @@ def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
     out = []
     for (num, den), s in zip(sums, specs):
         num, den = jnp.sum(num, axis=-1), jnp.sum(den, axis=-1)
-        out.append(jnp.where(den > 0, jnp.clip(_ratio(num, den, s), 0.0, 1.0), 0.0))
+        out.append(jnp.where(den > 0, jnp.clip(mapped_ratio(num, den, s), 0.0, 1.0), 0.0))
     return jnp.stack(out, axis=-1)
 
 
 __all__ = ["DEFAULT_DESCRIPTORS", "DESCRIPTORS", "SPREAD_SCALE", "Descriptor", "DescriptorSpec", "Measure",
            "StepView", "UnknownDescriptorError", "check_descriptors", "describe",
-           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "step_terms", "parse_descriptors"]
+           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "mapped_ratio", "step_sums", "parse_descriptors"]

@@ -12,8 +12,14 @@ The spread term is off unless a seed has a spread target. It is measured after t
 that the step's moves are what it rewards. These are the terms for the thesis' two
 descriptors; a seeds config over others (`SeedsConfig.descriptors`, growth's run
 descriptors) pulls the same way toward its two, each step's value read by the descriptor's
-own measure and mapped by its range (qd_core.descriptors.step_terms). Short runs of it (2e5 steps, weights 0.05 to 0.25)
-lowered the win rate without moving the spread; what longer runs do is in docs/repertoire.md.
+own measure and mapped by its range (qd_core.descriptors.step_sums). Short runs of it (2e5
+steps, weights 0.05 to 0.25) lowered the win rate without moving the spread; what longer
+runs do is in docs/repertoire.md.
+
+That is "step" shaping (the default, which made the bundled seeds). `SeedsConfig.shaping =
+"episode"` rewards each step instead by how much it brings the episode's running value of
+each descriptor closer to its target (`episode_bonus`): the pull a descriptor that is 0 or 1
+on each step, such as melee_flank, needs to settle between the two.
 
 The QD emitter's aimed offspring (qd_core.aiming) get the same bonus on replayed episodes,
 from their stored actions and world states (`stored_behaviour_bonus`).
@@ -53,8 +59,8 @@ from qmix_rl.rollout import (
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
-from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, SeedsConfig
-from qd_core.descriptors import SPREAD_SCALE, step_terms
+from qd_core.config import DEFAULT_DESCRIPTORS, SHAPINGS, DescriptorSpec, SeedsConfig
+from qd_core.descriptors import SPREAD_SCALE, mapped_ratio, step_sums
 from qd_core.scoring import descriptors_from_stats, measured_rollout
 
 class ShapedState(NamedTuple):
@@ -66,6 +72,9 @@ class ShapedState(NamedTuple):
     spread_target: jax.Array  # () its target of the second descriptor
     spread_weight: jax.Array  # () 0 when the seed has no second target
     start: Any  # SMAX's unit state at the episode's start (the battle axis)
+    # (descriptor, (numerator, denominator)) sums of this episode's steps so far: what
+    # "episode" shaping measures the distance to its targets on
+    sums: jax.Array  # (2, 2)
 
 
 def bonus_from_terms(share_terms, target, weight, spread_terms=None, spread_target=0.0,
@@ -78,6 +87,26 @@ def bonus_from_terms(share_terms, target, weight, spread_terms=None, spread_targ
         return bonus
     spread, has_pair = spread_terms
     return bonus - spread_weight * jnp.where(has_pair, jnp.abs(spread - spread_target), 0.0)
+
+
+def episode_bonus(sums: jax.Array, step, specs: Sequence[DescriptorSpec], targets,
+                  weights) -> jax.Array:
+    """The "episode" shaping bonus of one step: per descriptor, weight x how much the step
+    brings the episode's running (numerator, denominator) `sums` (2, 2) closer to the
+    target, measured as |numerator - r x denominator| / (high - low), with r the target's
+    raw value. Over an episode the bonuses add up to -weight x denominator x |the episode's
+    descriptor - target| (a telescoping sum): the pull is toward the episode's value, which
+    the grid measures, not toward each step's. A descriptor that is 0 or 1 on each step
+    (melee_flank) gets no pull from "step" shaping toward a share between its extremes:
+    mapped by a range narrower than [0, 1], each flanking step lies far above any target
+    and is penalised more than a step that does not flank."""
+    bonus = jnp.zeros(())
+    for i, ((num, den), s) in enumerate(zip(step, specs)):
+        raw = s.low + targets[i] * (s.high - s.low)
+        before = jnp.abs(sums[i, 0] - raw * sums[i, 1])
+        after = jnp.abs(sums[i, 0] + num - raw * (sums[i, 1] + den))
+        bonus = bonus - weights[i] * (after - before) / (s.high - s.low)
+    return bonus
 
 
 def stored_step_behaviour(actions: jax.Array, world_state: jax.Array, num_allies: int,
@@ -122,41 +151,61 @@ def stored_behaviour_bonus(actions, world_state, valid, target, weight, spread_t
 class ShapedTeamEnv(TeamEnv):
     """TeamEnv whose reward carries the behaviour bonus toward targets on `descriptors`
     (the module docstring's formula, with each descriptor's per-step value in place of
-    movement share and spread: qd_core.descriptors.step_terms). The targets and weights
+    movement share and spread: qd_core.descriptors.step_sums), or with `shaping="episode"`
+    the bonus of `episode_bonus`. The targets and weights
     live in the env state (a `ShapedState`), so one compiled program serves every target;
     set them after reset. Observations are the plain ones: a seed is an ordinary team."""
 
     def __init__(self, scenario: str,
-                 descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS):
+                 descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS,
+                 shaping: str = "step"):
         super().__init__(scenario)
+        if shaping not in SHAPINGS:
+            raise ValueError(f"unknown shaping {shaping!r}; choose one of {SHAPINGS}")
         self.descriptors = tuple(descriptors)
-        self._terms = step_terms(self.descriptors, self.env, self.num_agents)
+        self.shaping = shaping
+        self._sums = step_sums(self.descriptors, self.env, self.num_agents)
 
     def reset(self, key: jax.Array):
         obs, world, avail, smax = super().reset(key)
         zero = jnp.zeros(())
-        return obs, world, avail, ShapedState(smax, zero, zero, zero, zero, smax.state)
+        return obs, world, avail, ShapedState(smax, zero, zero, zero, zero, smax.state,
+                                              jnp.zeros((2, 2)))
 
     def step(self, key: jax.Array, state: ShapedState, actions: jax.Array, auto_reset: bool):
         if auto_reset:
             raise ValueError("ShapedTeamEnv steps through step_batch_auto_reset")
         obs, world, avail, smax, reward, done = super().step(key, state.smax, actions, False)
-        return (obs, world, avail, state._replace(smax=smax),
-                reward + self.bonus(state, actions, smax), done)
+        step = self._step_sums(state, actions, smax)
+        sums = state.sums + jnp.stack([jnp.stack(pair) for pair in step])
+        return (obs, world, avail, state._replace(smax=smax, sums=sums),
+                reward + self._bonus(state, step), done)
+
+    def _step_sums(self, state: ShapedState, actions: jax.Array, next_smax):
+        return self._sums(state.smax.state, actions, next_smax.state, state.start,
+                          state.smax.state.step)
 
     def bonus(self, state: ShapedState, actions: jax.Array, next_smax) -> jax.Array:
         """The shaping bonus of one step from `state` with the allies' `actions` to SMAX's
-        `next_smax`. A descriptor's step value is not clipped: the descriptor clips only its
-        episode mean, and a clipped step term would give no pull to a team beyond its range."""
-        first, second = self._terms(state.smax.state, actions, next_smax.state, state.start,
-                                    state.smax.state.step)
+        `next_smax`."""
+        return self._bonus(state, self._step_sums(state, actions, next_smax))
+
+    def _bonus(self, state: ShapedState, step) -> jax.Array:
+        # A "step" term is not clipped: the descriptor clips only its episode value, and a
+        # clipped step term would give no pull to a team beyond its range.
+        if self.shaping == "episode":
+            return episode_bonus(state.sums, step, self.descriptors,
+                                 (state.target, state.spread_target),
+                                 (state.weight, state.spread_weight))
+        first, second = ((mapped_ratio(num, den, s), den > 0)
+                         for (num, den), s in zip(step, self.descriptors))
         return bonus_from_terms(first, state.target, state.weight, second,
                                 state.spread_target, state.spread_weight)
 
     def step_batch_auto_reset(self, keys: jax.Array, states: ShapedState, actions: jax.Array):
         obs, world, avail, new, reward, done = super().step_batch_auto_reset(keys, states, actions)
         # A fresh episode keeps its env's targets and weights (reset would zero them); its
-        # `start` is its own, from the reset.
+        # `start` and its zero `sums` are its own, from the reset.
         new = new._replace(target=states.target, weight=states.weight,
                            spread_target=states.spread_target,
                            spread_weight=states.spread_weight)
@@ -183,7 +232,7 @@ def make_seed_trainer(cfg: SeedsConfig, nets: TeamNetworks) -> SeedTrainer:
     cfg.validate()
     train = cfg.train
     plain_env = TeamEnv(train.scenario)
-    shaped_env = ShapedTeamEnv(train.scenario, cfg.descriptors)
+    shaped_env = ShapedTeamEnv(train.scenario, cfg.descriptors, cfg.shaping)
     # One device: the seeds are already a batch (vmapped), each with few envs.
     trainer = make_pretrainer(train, shaped_env, nets, make_mesh(1))
     tx = make_optimizer(train)
