@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, EmitterConfig, EvolveConfig
+from qd_core.grid import cell_index, grid_shape
 from qd_core.descriptors import (
     DESCRIPTORS, StepView, UnitTypes, UnknownDescriptorError, descriptors_from_sums,
     episode_measures, parse_descriptors,
@@ -124,9 +125,24 @@ def test_descriptors_are_chosen_by_name_with_their_own_or_a_given_range():
                       ("movement_share", "exactly two"),
                       ("front_lead,front_lead", "twice"),
                       ("movement_share,melee_depth:2:1", "low < high"),
-                      ("movement_share,melee_depth:a:b", "name:low:high")):
+                      ("movement_share,melee_depth:a:b", "name:low:high"),
+                      ("movement_share:0,ally_spread", "1 to 50 bins"),
+                      ("movement_share:0:1:51,ally_spread", "1 to 50 bins"),
+                      ("movement_share:2.5,ally_spread", "whole number"),
+                      ("movement_share:0:1:5:5,ally_spread", r"write name\[:low:high\]\[:bins\]")):
         with pytest.raises(UnknownDescriptorError, match=says):
             parse_descriptors(bad)
+
+
+def test_bins_are_chosen_per_descriptor_and_number_the_cells_column_first():
+    specs = parse_descriptors("movement_share:3,melee_flank:0:0.3:2")
+    assert specs == (DescriptorSpec("movement_share", 0.0, 1.0, 3),
+                     DescriptorSpec("melee_flank", 0.0, 0.3, 2))
+    shape = grid_shape(specs)
+    assert shape == (3, 2) and grid_shape(DEFAULT_DESCRIPTORS) == (10, 10)
+    # cell = column + 3 x row: the first descriptor picks the column.
+    points = jnp.array([[0.1, 0.1], [0.5, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]])
+    assert np.asarray(cell_index(points, shape)).tolist() == [0, 1, 2, 3, 5]
 
 
 def test_a_run_config_records_its_descriptors_and_an_older_one_reads_as_the_thesis():

@@ -1,5 +1,5 @@
-"""A run over descriptors the user chose, as a user runs it: evolve, resume, re-evaluate,
-report."""
+"""A run over descriptors the user chose, with their ranges and bins (a grid of 4 x 3
+cells), as a user runs it: evolve, resume, re-evaluate, report."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ runner = CliRunner()
 TINY = ["--hidden-size", "8", "--mixer-embed-dim", "8", "--mixer-hypernet-hidden", "8",
         "--num-envs", "4", "--batch-size", "2", "--pg-offspring", "0", "--random-init", "4",
         "--chunk-iterations", "2", "--checkpoint-every", "2"]
-CHOSEN = "movement_share,melee_depth:-6:3"
+CHOSEN = "movement_share:4,melee_depth:-6:3:3"
+SHAPE = (4, 3)
 
 
 def invoke(*args):
@@ -32,15 +33,19 @@ def chosen_run(tmp_path_factory):
     result = invoke("evolve", *TINY, "--descriptors", CHOSEN, "--total-steps", 2 * 2 * 4 * 100,
                     "--out", out)
     assert result.exit_code == 0, result.output
-    assert "grid over movement_share over [0, 1], melee_depth over [-6, 3]" in " ".join(
-        result.output.split())
+    assert ("grid over movement_share over [0, 1] in 4 bins, melee_depth over [-6, 3] in 3 "
+            "bins") in " ".join(result.output.split())
     return out
 
 
 def test_the_run_records_its_descriptors_and_keeps_them_on_resume(chosen_run):
     recorded = json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"]
-    assert recorded == [{"name": "movement_share", "low": 0.0, "high": 1.0},
-                        {"name": "melee_depth", "low": -6.0, "high": 3.0}]
+    assert recorded == [{"name": "movement_share", "low": 0.0, "high": 1.0, "bins": 4},
+                        {"name": "melee_depth", "low": -6.0, "high": 3.0, "bins": 3}]
+    from qd_core.repertoire import load_repertoire
+
+    rep = load_repertoire(chosen_run / "repertoire.safetensors")
+    assert rep.grid_shape == SHAPE and rep.fitness.shape == (12,)
     changed = invoke("evolve", "--resume", chosen_run, "--descriptors",
                      "movement_share,ally_spread")
     assert changed.exit_code == 2
@@ -62,12 +67,22 @@ def test_reevaluation_and_report_speak_of_the_chosen_descriptors(chosen_run):
     assert "ally_spread" not in table.columns
     for r in table.to_dict("records"):  # each team where its re-evaluated descriptors put it
         played = jnp.array([r["movement_share"], r["melee_depth"]])
-        assert r["played_cell"] == int(cell_index(played))
+        assert r["played_cell"] == int(cell_index(played, SHAPE))
+        # The grid's own bins: column = floor(4 x movement share), row = floor(3 x depth).
+        col, row = (min(int(v * n), n - 1) for v, n in zip(played.tolist(), SHAPE))
+        if all(abs(v * n - round(v * n)) > 1e-3 for v, n in zip(played.tolist(), SHAPE)):
+            assert r["played_cell"] == col + 4 * row
         assert 0.0 <= r["melee_depth"] <= 1.0
+    strong = [r for r in table.to_dict("records") if r["win_rate"] >= 0.8]
+    summary = " ".join(result.output.split())
+    cols = {int(r["played_cell"]) % 4 for r in strong}
+    assert f"spanning {len(cols)} movement-share columns" in summary
     assert invoke("report", chosen_run).exit_code == 0
     page = (chosen_run / "report.html").read_text()
     assert "x: movement share (columns), y: melee depth (rows" in page
     assert "melee depth (stored)" in page
+    assert "repeat(4, " in page and page.count('title="cell ') == 12  # the explorer's 4 x 3
+    assert "cell index = column + 4 x row" in page
 
 
 @pytest.mark.parametrize("args, message", [

@@ -47,9 +47,9 @@ class EvolveOptions:
         help=("Fresh envs an offspring that would take a cell is scored on again before it is "
               "added, judged on the mean of both scores (0: never, as the thesis)."))]
     descriptors = Annotated[str, typer.Option(
-        help=("The grid's two axes, name[:low:high] each, comma-separated (a range defaults "
-              "to the descriptor's own); the descriptors and their formulas are in "
-              "docs/descriptors.md."))]
+        help=("The grid's two axes, name[:low:high][:bins] each, comma-separated (a range "
+              "defaults to the descriptor's own, bins to 10); the descriptors and their "
+              "formulas are in docs/descriptors.md."))]
     batch_size = Annotated[int, typer.Option(
         help="Offspring per iteration (PG + head + Iso+LineDD).")]
     pg_offspring = Annotated[int, typer.Option(
@@ -160,8 +160,8 @@ def evolve(
     num_processes: Optional[int] = num_processes_option(),
     process_id: Optional[int] = process_id_option(),
 ) -> None:
-    """Fill a 10x10 grid of two behaviour descriptors (by default movement share and ally
-    spread) with strong QMIX teams.
+    """Fill a grid of two behaviour descriptors (by default the thesis' 10 x 10 of movement
+    share and ally spread) with strong QMIX teams.
 
     Writes metrics.csv, repertoire.safetensors, run_state.safetensors, heatmap.png and
     curves.png into --out.
@@ -317,7 +317,7 @@ def _evolve_with_progress(cfg: EvolveConfig, out: Path, seeds, seed_refs, resume
 
 def export_elite(
     run_dir: Path = typer.Argument(..., help="An evolve run directory (or repertoire file)."),
-    cell: Optional[int] = typer.Option(None, help="Grid cell (col + 10*row); default the best."),
+    cell: Optional[int] = typer.Option(None, help="Grid cell (column + columns x row; 10 columns on the thesis' grid); default the best."),
     out: Path = typer.Option(..., help="File to write (.safetensors, or .onnx with "
                                        "--format onnx)."),
     format: str = typer.Option(

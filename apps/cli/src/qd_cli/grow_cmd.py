@@ -53,7 +53,7 @@ class GrowOptions:
     max_attempts = Annotated[int, typer.Option(
         help="Rounds a cell is aimed at, at most.")]
     descriptors = Annotated[str, typer.Option(
-        help=("The grid's two axes, name[:low:high] each (as qd evolve's): the cells growth "
+        help=("The grid's two axes, name[:low:high][:bins] each (as qd evolve's): the cells growth "
               "aims at and shapes its seeds toward (docs/descriptors.md)."))]
     shaping = Annotated[str, typer.Option(
         help=("How a seed's bonus measures its distance to its target: 'step' (each step's "

@@ -66,11 +66,13 @@ def reevaluate(
     write_reevaluation(table, out)
     heatmap = Path(run_dir) / WIN_RATE_HEATMAP_FILE
     atomic_write_bytes(heatmap, win_rate_heatmap_png(
-        table, f"Re-evaluated win rate where each team plays ({num_envs} envs per elite)"))
+        table, f"Re-evaluated win rate where each team plays ({num_envs} envs per elite)",
+        rep.grid_shape))
     print_table(table)
     console.print(f"{len(chosen) * num_envs:,} episodes in {seconds:.1f} s; written to {out} "
                   f"and {heatmap}")
-    console.print(summarize_repertoire(table, thresholds.min_episode_share).line())
+    console.print(summarize_repertoire(table, thresholds.min_episode_share,
+                                       shape=rep.grid_shape).line())
     print_styles(table, thresholds.min_episode_share)
 
 

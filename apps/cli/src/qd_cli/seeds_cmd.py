@@ -40,7 +40,8 @@ class SeedsOptions:
         help=("Per-step spread shaping weight: reward - spread_weight x |ally spread - spread "
               "target|."))]
     descriptors = Annotated[str, typer.Option(
-        help=("The two descriptors the targets are of, name[:low:high] each (as qd evolve's); "
+        help=("The two descriptors the targets are of, name[:low:high][:bins] each (as qd "
+              "evolve's); "
               "each target is in the descriptor's range mapped to [0, 1] (docs/descriptors.md)."))]
     shaping = Annotated[str, typer.Option(
         help=("How the bonus measures the distance to a target: 'step' (each step's value) or "
@@ -148,10 +149,10 @@ def _seeds_with_progress(cfg: SeedsConfig, out: Path, total: int) -> list[dict]:
 def _seed_line(r: dict, cfg: SeedsConfig) -> str:
     import jax.numpy as jnp
 
-    from qd_core.grid import cell_index
+    from qd_core.grid import cell_index, grid_shape
 
     first, second = (d.name for d in cfg.descriptors)
-    cell = int(cell_index(jnp.array([r[first], r[second]])))
+    cell = int(cell_index(jnp.array([r[first], r[second]]), grid_shape(cfg.descriptors)))
     goal = r[f"target_{second}"]
     second_goal = "" if goal == "" else f"target {_words(second)} {goal:g} -> "
     return (f"seed {r['seed']}: target {_words(first)} {r[f'target_{first}']:g} -> "

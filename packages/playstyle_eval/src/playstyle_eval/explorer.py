@@ -24,14 +24,13 @@ from playstyle_eval.reevaluate import table_descriptors, win_rate_text
 from playstyle_eval.summary import played_repertoire
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
 from qd_core.descriptors import descriptor_label
-
-GRID_ROWS = GRID_COLS = 10
+from qd_core.grid import GRID_SHAPE, GridShape
 
 EXPLORER_STYLE = """
 .explorer { display: flex; gap: 1.5em; align-items: flex-start; flex-wrap: wrap; }
 .explorer > div:first-child { flex: 0 0 auto; max-width: 470px; }
-.qdgrid { display: grid; grid-template-columns: repeat(10, 44px); gap: 2px; }
-.qdgrid button { width: 44px; height: 44px; border: 1px solid #bbb; font-size: 10px;
+.qdgrid { display: grid; gap: 2px; }
+.qdgrid button { width: 100%; height: 100%; border: 1px solid #bbb; font-size: 10px;
   padding: 0; cursor: pointer; line-height: 1.2; color: #111; }
 .qdgrid button.empty { background: #f4f4f4; color: #bbb; cursor: default; }
 .qdgrid button.dim { opacity: 0.2; }
@@ -210,13 +209,17 @@ def explorer_data(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
 
 
 def explorer_html(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
-                  page_dir: Optional[Path], min_episode_share: float) -> str:
+                  page_dir: Optional[Path], min_episode_share: float,
+                  shape: GridShape = GRID_SHAPE) -> str:
+    """The grid of `shape` (qd_core.grid), its filters and the card; `shape` is the run's."""
     data = explorer_data(run_dir, table, gif_dir, page_dir, min_episode_share)
     by_cell = {c["played_cell"]: c for c in data["cells"]}
+    cols, rows = shape
+    size = max(24, min(44, 440 // cols))  # a finer grid: smaller buttons, the same width
     buttons = []
-    for row in reversed(range(GRID_ROWS)):  # row 0 (least spread) at the bottom
-        for col in range(GRID_COLS):
-            cell = col + GRID_COLS * row
+    for row in reversed(range(rows)):  # row 0 (least spread) at the bottom
+        for col in range(cols):
+            cell = col + cols * row
             c = by_cell.get(cell)
             if c is None:
                 buttons.append(f'<button class="empty" disabled title="cell {cell}: no team '
@@ -235,7 +238,8 @@ def explorer_html(run_dir: Path, table: pd.DataFrame, gif_dir: Path,
         '<div class="filters">tag: <select id="tag-filter"><option value="">any</option>'
         f'{options}</select> minimum win rate: <input id="min-win" type="range" min="0" '
         'max="100" step="5" value="0"> <span id="min-win-text">0%</span></div>'
-        '<div class="explorer"><div><div class="qdgrid">' + "".join(buttons) + "</div>"
+        f'<div class="explorer"><div><div class="qdgrid" style="grid-template-columns: '
+        f'repeat({cols}, {size}px); grid-auto-rows: {size}px">' + "".join(buttons) + "</div>"
         f"<p>x: {html.escape(x_label)} (columns), y: {html.escape(y_label)} (rows, least at "
         "the bottom); each filled cell shows the re-evaluated win rate of the team that plays there. Click a "
         "cell.</p></div>"

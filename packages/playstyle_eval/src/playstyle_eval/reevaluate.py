@@ -132,7 +132,7 @@ def reevaluate(rep: Repertoire, cells: Sequence[int], cfg: ReevaluationConfig = 
     rates = np.asarray(fired).mean(axis=-1)  # (K, tags)
     # Pooled over the re-evaluation episodes, as scoring pools over its own.
     played = np.asarray(descriptors_from_stats(stats, specs))  # (K, 2)
-    played_cells = np.asarray(cell_index(played))
+    played_cells = np.asarray(cell_index(played, rep.grid_shape))
     rows = []
     for i, cell in enumerate(cells):
         wins = int(np.sum(stats.won[i]))

@@ -28,6 +28,7 @@ from playstyle_eval.styles import NAMED_STYLES, style_teams
 from playstyle_eval.summary import summarize_repertoire, win_rate_heatmap_png
 from playstyle_eval.tags import TAG_LABELS, TagThresholds
 from qd_core.config import descriptor_specs
+from qd_core.grid import grid_shape
 from qd_core.descriptors import descriptor_label
 from qmix_rl.checkpoint import BUILTIN_PREFIX, resolve_policy_path
 from smax_runtime.fileio import atomic_write_text
@@ -107,22 +108,22 @@ def _reevaluation_table(run_dir: Path) -> str:
     return elites_table_html(read_reevaluation(path), TagThresholds().min_episode_share)
 
 
-def _explorer(run_dir: Path, gif_dir: Path, page_dir: Optional[Path]) -> str:
+def _explorer(run_dir: Path, gif_dir: Path, page_dir: Optional[Path], shape) -> str:
     path = run_dir / REEVALUATION_FILE
     if not path.is_file():
         return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
     return explorer_html(run_dir, read_reevaluation(path), gif_dir, page_dir,
-                         TagThresholds().min_episode_share)
+                         TagThresholds().min_episode_share, shape)
 
 
-def _repertoire_quality(run_dir: Path) -> str:
+def _repertoire_quality(run_dir: Path, shape) -> str:
     """The summary line and the win-rate heat map, from the re-evaluation table."""
     path = run_dir / REEVALUATION_FILE
     if not path.is_file():
         return _missing("re-evaluation", f"qd reevaluate {run_dir} --all-cells")
     table = read_reevaluation(path)
-    summary = summarize_repertoire(table, TagThresholds().min_episode_share)
-    png = win_rate_heatmap_png(table, "Re-evaluated win rate, each team where it plays")
+    summary = summarize_repertoire(table, TagThresholds().min_episode_share, shape=shape)
+    png = win_rate_heatmap_png(table, "Re-evaluated win rate, each team where it plays", shape)
     note = (f" ({int(table['episodes'].iloc[0])} fresh envs per elite)"
             if "episodes" in table.columns and len(table) else "")
     return (f"<p><b>{html.escape(summary.line())}</b>{html.escape(note)}.</p>"
@@ -263,7 +264,9 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
         config = json.loads((run_dir / "config.json").read_text())
     evolve = config.get("evolve", {})
     seeds = config.get("seed_policies", [])
-    axes = [descriptor_label(s.name) for s in descriptor_specs(evolve.get("descriptors"))]
+    specs = descriptor_specs(evolve.get("descriptors"))
+    axes = [descriptor_label(s.name) for s in specs]
+    shape = grid_shape(specs)
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>QD run {html.escape(run_dir.name)}"
         f"</title><style>{_STYLE}</style></head><body>",
@@ -272,14 +275,14 @@ def build_report(run_dir: Path, gif_dir: Optional[Path] = None,
         f"{html.escape(', '.join(seeds) or 'none')}.</p>",
         _metrics_summary(run_dir),
         "<h2>Strong cells: the re-evaluated win rate where each team plays</h2>",
-        _repertoire_quality(run_dir),
+        _repertoire_quality(run_dir, shape),
         "<h2>Named playstyles: the strongest team that shows each</h2>",
         _styles(run_dir, gif_dir, page_dir),
         "<h2>Explore: click a cell to see its team</h2>",
-        _explorer(run_dir, gif_dir, page_dir),
+        _explorer(run_dir, gif_dir, page_dir, shape),
         "<h2>Fitness over the grid</h2>",
-        f"<p>x: {html.escape(axes[0])}, y: {html.escape(axes[1])}; cell index = column + 10 x "
-        "row.</p>",
+        f"<p>x: {html.escape(axes[0])}, y: {html.escape(axes[1])}; cell index = column + "
+        f"{shape[0]} x row.</p>",
         _image(run_dir / "heatmap.png", "heat map") if (run_dir / "heatmap.png").is_file()
         else _missing("heat map", f"qd evolve --out {run_dir}"),
         "<h2>Coverage, max fitness and QD score</h2>",

@@ -22,7 +22,7 @@ from playstyle_eval.reevaluate import table_descriptors
 from playstyle_eval.tags import TAG_LABELS, TAG_NAMES
 from qd_core.config import STRONG_WIN_RATE
 from qd_core.descriptors import descriptor_label
-from qd_core.grid import GRID_SHAPE
+from qd_core.grid import GRID_SHAPE, GridShape
 
 NO_TAGS = "(no tag)"
 WIN_RATE_HEATMAP_FILE = "winrate_heatmap.png"
@@ -68,10 +68,12 @@ def played_repertoire(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def summarize_repertoire(table: pd.DataFrame, min_episode_share: float = 0.5,
-                         strong_win_rate: float = STRONG_WIN_RATE) -> RepertoireSummary:
+                         strong_win_rate: float = STRONG_WIN_RATE,
+                         shape: GridShape = GRID_SHAPE) -> RepertoireSummary:
     """Summarise a re-evaluation table (`reevaluate`'s rows: cell, played_cell, win_rate,
-    fitness, tag_<rule>), counting each team in the cell where it plays."""
-    cols = GRID_SHAPE[1]
+    fitness, tag_<rule>) of a grid of `shape`, counting each team in the cell where it
+    plays."""
+    cols = shape[0]
     played = played_repertoire(table).to_dict("records")
     strong_rows = [r for r in played if float(r["win_rate"]) >= strong_win_rate]
     strong = sorted(int(r["played_cell"]) for r in strong_rows)
@@ -99,14 +101,15 @@ def summary_axes(names) -> tuple[str, str]:
     return x, y
 
 
-def win_rate_heatmap_png(table: pd.DataFrame, title: str) -> bytes:
-    """The re-evaluated win rate per cell where the teams play (`played_repertoire`) as a
-    PNG; cells where no re-evaluated team plays stay grey."""
+def win_rate_heatmap_png(table: pd.DataFrame, title: str,
+                         shape: GridShape = GRID_SHAPE) -> bytes:
+    """The re-evaluated win rate per cell where the teams play (`played_repertoire`) on a
+    grid of `shape`, as a PNG; cells where no re-evaluated team plays stay grey."""
     from qd_core.plots import figure_png, grid_figure, named_axes
 
-    values = np.full(GRID_SHAPE[0] * GRID_SHAPE[1], np.nan)
+    values = np.full(shape[0] * shape[1], np.nan)
     for r in played_repertoire(table).to_dict("records"):
         values[int(r["played_cell"])] = 100 * float(r["win_rate"])
     return figure_png(grid_figure(values, title, vmin=0.0, vmax=100.0, value_format="{:.0f}%",
                                   colorbar_label="re-evaluated win rate (%)", dark_below=70.0,
-                                  axes=named_axes(table_descriptors(table))))
+                                  axes=named_axes(table_descriptors(table)), shape=shape))

@@ -21,16 +21,19 @@ SHAPINGS = ("step", "episode")
 
 @dataclass(frozen=True)
 class DescriptorSpec:
-    """One axis of the grid: a descriptor of qd_core.descriptors by name, and the range of
-    its raw value that the axis' 10 bins cover (mapped to [0, 1], clipped)."""
+    """One axis of the grid: a descriptor of qd_core.descriptors by name, the range of its
+    raw value that the axis covers (mapped to [0, 1], clipped) and the number of equal bins
+    it is cut into."""
 
     name: str
     low: float
     high: float
+    bins: int = 10  # the thesis' 10 per axis
 
     def __post_init__(self):  # JSON gives ints for whole numbers
         object.__setattr__(self, "low", float(self.low))
         object.__setattr__(self, "high", float(self.high))
+        object.__setattr__(self, "bins", int(self.bins))
 
 
 # The thesis' grid: movement share over [0, 1], ally spread over [0, 8] map units.
@@ -40,8 +43,9 @@ DEFAULT_DESCRIPTOR_TEXT = "movement_share,ally_spread"
 
 
 def descriptor_specs(raw) -> tuple[DescriptorSpec, ...]:
-    """DescriptorSpecs from a config's JSON (a list of {name, low, high}); a run recorded
-    before descriptors could be chosen used the thesis' two."""
+    """DescriptorSpecs from a config's JSON (a list of {name, low, high, bins}); a run
+    recorded before descriptors could be chosen used the thesis' two, one recorded before
+    bins could be chosen 10 per axis."""
     if raw is None:
         return DEFAULT_DESCRIPTORS
     return tuple(s if isinstance(s, DescriptorSpec) else DescriptorSpec(**s) for s in raw)

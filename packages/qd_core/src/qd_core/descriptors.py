@@ -8,7 +8,8 @@ numerator and a denominator (`Measure`), the shared rollout adds them up in its 
     descriptor = clip((value - low) / (high - low), 0, 1)
 
 with `low` and `high` the run's range for it (`DescriptorSpec`), 0 where the denominator
-never grew. The grid's 10 bins per descriptor cover [0, 1] after that mapping. A step after
+never grew. The grid's bins per descriptor (10 unless the run chose others) cover [0, 1]
+after that mapping. A step after
 an env's episode ended counts for nothing. The quantities (map units, SMAX's 32 x 32 map):
 
 - `movement_share` (thesis eq 3.3-3.4): movement / (movement + attack) actions of the alive
@@ -66,6 +67,8 @@ EARLY_STEPS = 30
 FLANK_DEPTH = 1.0
 FLANK_MAX_UNITS = 2
 TANK_LEAD = 2.0
+# Bins per axis, at most: a grid of 50 x 50 holds 2,500 teams' parameters in memory.
+MAX_BINS = 50
 
 
 class UnitTypes(NamedTuple):
@@ -249,24 +252,31 @@ def check_descriptors(specs: Sequence[DescriptorSpec]) -> None:
         if not s.low < s.high:
             raise UnknownDescriptorError(
                 f"the range of {s.name} must have low < high, got {s.low:g} to {s.high:g}")
+        if not 1 <= s.bins <= MAX_BINS:
+            raise UnknownDescriptorError(
+                f"{s.name} must have 1 to {MAX_BINS} bins, got {s.bins}")
 
 
 def parse_descriptors(text: str) -> tuple[DescriptorSpec, ...]:
-    """`name[:low:high],name[:low:high]` (a range defaults to the descriptor's own)."""
+    """`name[:low:high][:bins],name[:low:high][:bins]`: `name` alone takes the descriptor's
+    own range and 10 bins, `name:bins` its own range, `name:low:high` 10 bins."""
     specs = []
     for part in (p.strip() for p in text.split(",")):
-        name, *bounds = part.split(":")
+        name, *fields = part.split(":")
         d = _known(name)
-        if not bounds:
-            specs.append(DescriptorSpec(name, d.default_low, d.default_high))
-            continue
+        example = f"{name}:{d.default_low:g}:{d.default_high:g}:10"
+        if len(fields) not in (0, 1, 2, 3):
+            raise UnknownDescriptorError(
+                f"{part!r}: write name[:low:high][:bins], for example {example}")
         try:
-            low, high = (float(b) for b in bounds)
+            low, high = ((float(fields[0]), float(fields[1])) if len(fields) >= 2
+                         else (d.default_low, d.default_high))
+            bins = int(fields[-1]) if len(fields) in (1, 3) else 10
         except ValueError:
             raise UnknownDescriptorError(
-                f"{part!r}: a range is written name:low:high, for example "
-                f"{name}:{d.default_low:g}:{d.default_high:g}") from None
-        specs.append(DescriptorSpec(name, low, high))
+                f"{part!r}: a range is written name:low:high and bins as a whole number, for "
+                f"example {example}") from None
+        specs.append(DescriptorSpec(name, low, high, bins))
     specs = tuple(specs)
     check_descriptors(specs)
     return specs
@@ -283,7 +293,8 @@ def axis_title(name: str, low: float, high: float) -> str:
 
 
 def describe(specs: Sequence[DescriptorSpec]) -> str:
-    return ", ".join(f"{s.name} over [{s.low:g}, {s.high:g}]" for s in specs)
+    return ", ".join(f"{s.name} over [{s.low:g}, {s.high:g}]"
+                     + ("" if s.bins == 10 else f" in {s.bins} bins") for s in specs)
 
 
 def unit_types_of(smax) -> UnitTypes:

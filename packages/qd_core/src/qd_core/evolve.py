@@ -21,7 +21,7 @@ from qdax.utils.metrics import default_qd_metrics
 
 from qd_core.config import EvolveConfig
 from qd_core.emitters import episode_segment_example, make_emitter
-from qd_core.grid import GRID_SHAPE, grid_centroids
+from qd_core.grid import grid_centroids, grid_shape
 from qd_core.scoring import score_team, score_team_again, score_team_fitness
 from smax_runtime.devices import AXIS, check_divides, make_mesh, replicated, replicated_shapes
 from smax_runtime.env import TeamEnv
@@ -238,13 +238,14 @@ def _make_evolution(cfg: EvolveConfig, mesh: Mesh) -> Evolution:
     example = episode_segment_example(team_env, nets, cfg.network.hidden_size)
     parts = dict(
         scoring_function=scoring_function,
-        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh, GRID_SHAPE),
+        emitter=make_emitter(cfg.emitter, nets, cfg.loss, example, mesh,
+                             grid_shape(cfg.descriptors)),
         metrics_function=partial(default_qd_metrics, qd_offset=QD_OFFSET),
         repertoire_init=init_repertoire,
     )
     map_elites = (ConfirmingMAPElites(confirm=confirm, **parts) if cfg.confirm_envs
                   else MAPElites(**parts))
-    centroids = grid_centroids(GRID_SHAPE)
+    centroids = grid_centroids(grid_shape(cfg.descriptors))
     # Everything a program returns is replicated: every process holds the whole state, so
     # any of them can write it, and the next chunk takes it as it comes.
     everywhere = replicated(mesh)

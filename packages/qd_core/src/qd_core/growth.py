@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, GrowthConfig
-from qd_core.grid import GRID_SHAPE, cell_index, grid_centroids
+from qd_core.grid import GRID_SHAPE, GridShape, cell_index, grid_centroids, grid_shape
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, Repertoire, RepertoireError, load_repertoire,
     read_run_state_info,
@@ -126,9 +126,9 @@ def played_view(placed: Sequence[PlacedTeam]) -> dict[int, PlacedTeam]:
     return best
 
 
-def neighbours(cell: int, grid_shape: tuple[int, int] = GRID_SHAPE) -> list[tuple[int, bool]]:
+def neighbours(cell: int, grid_shape: GridShape = GRID_SHAPE) -> list[tuple[int, bool]]:
     """The 8-neighbourhood of a cell as (cell, diagonal), inside the grid."""
-    rows, cols = grid_shape
+    cols, rows = grid_shape
     r, c = divmod(cell, cols)
     out = []
     for dr in (-1, 0, 1):
@@ -150,7 +150,7 @@ def _rank(team: PlacedTeam) -> tuple:
 
 def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count: int,
                    strong_win_rate: float, max_attempts: int, reach: float,
-                   grid_shape: tuple[int, int] = GRID_SHAPE,
+                   grid_shape: GridShape = GRID_SHAPE,
                    consolidate_from: float = 0.0, aim_high: Optional[int] = None
                    ) -> list[Target]:
     """The round's targets (module docstring, step 2), at most `count`.
@@ -176,7 +176,7 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
                 continue
             if n not in options or _rank(team) < _rank(options[n][1]):
                 options[n] = (diagonal, team)
-    cols = grid_shape[1]
+    cols = grid_shape[0]
     # 0 for every cell without aim_high, else minus the cell's bin on that descriptor.
     height = (lambda c: 0) if aim_high is None else (
         lambda c: -(c % cols if aim_high == 0 else c // cols))
@@ -233,7 +233,7 @@ def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequ
                            *padded)
     won, fitness, desc = jax.device_get(
         _placement_fn(scenario, network, num_envs, tuple(descriptors))(stacked, key))
-    cells = np.asarray(cell_index(jnp.asarray(desc[:n])))
+    cells = np.asarray(cell_index(jnp.asarray(desc[:n]), grid_shape(descriptors)))
     return [PlacedTeam(i, labels[i], int(stored[i]), int(cells[i]), float(won[i]),
                        float(fitness[i]), (float(desc[i, 0]), float(desc[i, 1])))
             for i in range(n)]
@@ -459,6 +459,7 @@ class _Growth:
                              cfg.placement_envs, placement_key(cfg.seed, r), self.descriptors)
         targets = choose_targets(placed, _attempts(self.out, r), cfg.seeds_per_round,
                                  cfg.strong_win_rate, cfg.max_attempts, cfg.reach,
+                                 grid_shape(self.descriptors),
                                  consolidate_from=cfg.consolidate_from,
                                  aim_high=self.names.index(cfg.aim_high) if cfg.aim_high
                                  else None)
@@ -637,7 +638,7 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
                     rep.spec, rep.network, rep.config)
     plot_heatmap(out / "heatmap.png", rep.fitness,
                  f"growth, {last + 1} rounds: each team in the cell where it plays",
-                 grid_axes(cfg.evolve.descriptors))
+                 grid_axes(descriptors), grid_shape(descriptors))
 
 
 def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qd_core.grid import GRID_SHAPE
+from qd_core.grid import GRID_SHAPE, GridShape
 from smax_runtime.fileio import atomic_write_bytes
 
 
@@ -39,13 +39,15 @@ THESIS_AXES = ("movement share (movement / (movement + attack) actions)",
 
 
 def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_format: str,
-                colorbar_label: str, dark_below: float, axes: tuple[str, str] = THESIS_AXES):
-    """A figure of one value per cell (row = the second descriptor, col = the first, cell 0
-    bottom-left, `axes` their titles); every cell shows its index, cells with a finite value
-    also the value. NaN or -inf cells are grey. Labels on cells darker than `dark_below` are
-    white."""
+                colorbar_label: str, dark_below: float, axes: tuple[str, str] = THESIS_AXES,
+                shape: GridShape = GRID_SHAPE):
+    """A figure of one value per cell of a grid of `shape` (qd_core.grid: row = the second
+    descriptor, col = the first, cell 0 bottom-left, `axes` their titles); every cell shows
+    its index, cells with a finite value also the value. NaN or -inf cells are grey. Labels
+    on cells darker than `dark_below` are white."""
     plt = pyplot()
-    rows, cols = GRID_SHAPE
+    cols, rows = shape
+    fontsize = 7 * min(1.0, 10 / max(cols, rows))  # a finer grid: smaller labels
     grid = np.asarray(values, float).reshape(rows, cols)  # index = col + cols * row
     shown = np.ma.masked_invalid(np.where(np.isfinite(grid), grid, np.nan))
     fig, ax = plt.subplots(figsize=(7.5, 6.5))
@@ -59,7 +61,7 @@ def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_
             label = f"{c + cols * r}" + (
                 "\n" + value_format.format(value) if np.isfinite(value) else "")
             dark = np.isfinite(value) and value < dark_below
-            ax.text(x, y, label, ha="center", va="center", fontsize=7,
+            ax.text(x, y, label, ha="center", va="center", fontsize=fontsize,
                     color="white" if dark else "black")
     ax.set_xticks(np.linspace(0, 1, cols + 1))
     ax.set_yticks(np.linspace(0, 1, rows + 1))
@@ -73,10 +75,11 @@ def grid_figure(values: np.ndarray, title: str, vmin: float, vmax: float, value_
 
 
 def plot_heatmap(path: Path, fitness: np.ndarray, title: str,
-                 axes: tuple[str, str] = THESIS_AXES) -> None:
+                 axes: tuple[str, str] = THESIS_AXES, shape: GridShape = GRID_SHAPE) -> None:
     """Fitness per cell; empty cells (-inf) in grey."""
     _save(grid_figure(fitness, title, vmin=0.0, vmax=3.0, value_format="{:.2f}",
-                      colorbar_label="fitness (max 3)", dark_below=1.8, axes=axes), path)
+                      colorbar_label="fitness (max 3)", dark_below=1.8, axes=axes,
+                      shape=shape), path)
 
 
 def grid_axes(specs) -> tuple[str, str]:

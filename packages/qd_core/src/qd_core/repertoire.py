@@ -6,7 +6,7 @@
                       of its scores); -inf for an empty cell
   descriptor (C, 2)   the stored elite's two descriptors (config's evolve.descriptors;
                       movement share and ally spread unless the run chose others)
-  centroid (C, 2)     the cell's centre; cell index = col + 10 * row
+  centroid (C, 2)     the cell's centre; cell index = col + columns * row (qd_core.grid)
 metadata: format, format_version, package_version, scenario, spec, network, config (JSON),
 sha256 (the checksum, see smax_runtime.fileio).
 
@@ -82,6 +82,12 @@ class Repertoire:
         return descriptor_specs((self.config.get("evolve") or {}).get("descriptors"))
 
     @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(columns, rows): the bins of the grid's two descriptors (qd_core.grid)."""
+        first, second = self.descriptor_specs
+        return (first.bins, second.bins)
+
+    @property
     def filled(self) -> np.ndarray:
         return np.isfinite(self.fitness)
 
@@ -139,8 +145,13 @@ def load_repertoire(path: str | Path) -> Repertoire:
         x.shape[0] != cells for x in jax.tree.leaves(genotypes)
     ):
         raise RepertoireError(f"{str(path)!r} is damaged: arrays disagree on the number of cells")
-    return Repertoire(genotypes, fitness, descriptor, centroid, spec, network, config,
-                      meta.get("package_version", "?"), path)
+    rep = Repertoire(genotypes, fitness, descriptor, centroid, spec, network, config,
+                     meta.get("package_version", "?"), path)
+    cols, rows = rep.grid_shape
+    if cells != cols * rows:
+        raise RepertoireError(f"{str(path)!r} is damaged: {cells} cells for a grid of {cols} x "
+                              f"{rows} bins (its config's descriptors)")
+    return rep
 
 
 def elite_checkpoint(repertoire: Repertoire, cell: int) -> PolicyCheckpoint:

@@ -28,6 +28,7 @@ from jax.sharding import Mesh
 
 from qd_core.config import EvolveConfig
 from qd_core.evolve import METRIC_NAMES, compile_chunks, initial_population, make_evolution
+from qd_core.grid import grid_shape
 from qd_core.plots import grid_axes, plot_curves, plot_heatmap
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, RepertoireError, load_repertoire, load_run_state,
@@ -197,7 +198,7 @@ class _Evolution:
         title = f"MAP-Elites on {self.cfg.scenario}"
         plot_heatmap(self.out / "heatmap.png", np.asarray(self.repertoire.fitnesses),
                      f"{title}: fitness of the elites, iteration {self.iteration}",
-                     grid_axes(self.cfg.descriptors))
+                     grid_axes(self.cfg.descriptors), grid_shape(self.cfg.descriptors))
         plot_curves(self.out / "curves.png", self.rows, title)
 
     def at_checkpoint(self, done: int) -> None:
