@@ -139,6 +139,24 @@ def episode_env():
     return ShapedTeamEnv("2s3z", FLANK_GRID, shaping="episode")
 
 
+def test_auto_shaping_takes_what_the_descriptors_ask_for():
+    """A 0-or-1 step descriptor (melee_flank) gets episode shaping; the thesis' two keep the
+    step shaping that made the bundled seeds; a growth run recorded before the choice
+    existed resumes with step shaping."""
+    from qd_core.config import DEFAULT_DESCRIPTORS, GrowthConfig
+    from qd_core.descriptors import resolve_shaping
+
+    assert resolve_shaping("auto", DEFAULT_DESCRIPTORS) == "step"
+    assert resolve_shaping("auto", FLANK_GRID) == "episode"
+    assert resolve_shaping("step", FLANK_GRID) == "step"
+    assert SeedsConfig().shaping == "auto"
+    recorded = GrowthConfig().to_dict()
+    del recorded["seeds"]["shaping"]
+    assert GrowthConfig.from_dict(recorded).seeds.shaping == "step"
+    with pytest.raises(ValueError, match="unknown shaping"):
+        SeedsConfig(shaping="often").validate()
+
+
 def test_episode_shaping_of_a_hand_made_step(episode_env):
     """The bonus is how much the step brings the episode's running movement share toward the
     target: from 1 move in 4 actions (share 0.25, target 0.5: |1 - 0.5 x 4| = 1), two moves

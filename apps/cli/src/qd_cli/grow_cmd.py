@@ -57,8 +57,9 @@ class GrowOptions:
               "aims at and shapes its seeds toward (docs/descriptors.md)."))]
     shaping = Annotated[str, typer.Option(
         help=("How a seed's bonus measures its distance to its target: 'step' (each step's "
-              "value) or 'episode' (the episode's running value; for a descriptor that is 0 "
-              "or 1 on each step, such as melee_flank). See docs/repertoire.md."))]
+              "value), 'episode' (the episode's running value; for a descriptor that is 0 "
+              "or 1 on each step, such as melee_flank) or 'auto' (what the descriptors ask "
+              "for: 'step' on the thesis' two). See docs/findings.md."))]
     seed = Annotated[int, typer.Option(
         help="PRNG seed: same seed and options, same files.")]
     out = RunDirOption
@@ -95,7 +96,7 @@ def grow(
 
     Example: qd grow --init-policy builtin:2s3z --rounds 4 --out runs/grow
     """
-    from qd_core.descriptors import describe
+    from qd_core.descriptors import describe, resolve_shaping
     from qd_core.growth import GROW_STATE_FILE
 
     if resume is not None:
@@ -111,7 +112,7 @@ def grow(
                       + (f", budget {cfg.budget_minutes:g} min" if cfg.budget_minutes else "")
                       + f", over {describe(cfg.evolve.descriptors)}"
                       + (f", aiming high on {cfg.aim_high}" if cfg.aim_high else "")
-                      + f", {cfg.seeds.shaping} shaping"
+                      + f", {resolve_shaping(cfg.seeds.shaping, cfg.evolve.descriptors)} shaping"
                       + f"; writing to {out}")
     summary = _grow_with_progress(cfg, out, resume is not None)
     console.print(f"done: {summary['rounds']} rounds ({summary['stopped']}) in "

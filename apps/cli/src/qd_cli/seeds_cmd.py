@@ -44,9 +44,10 @@ class SeedsOptions:
               "evolve's); "
               "each target is in the descriptor's range mapped to [0, 1] (docs/descriptors.md)."))]
     shaping = Annotated[str, typer.Option(
-        help=("How the bonus measures the distance to a target: 'step' (each step's value) or "
+        help=("How the bonus measures the distance to a target: 'step' (each step's value), "
               "'episode' (the episode's running value; for a descriptor that is 0 or 1 on each "
-              "step, such as melee_flank)."))]
+              "step, such as melee_flank) or 'auto' (what the descriptors ask for: 'step' on "
+              "the thesis' two)."))]
     total_steps = Annotated[str, typer.Option(
         help="Env steps per seed.")]
     num_envs = Annotated[int, typer.Option(
@@ -107,9 +108,12 @@ def seeds(
     out = prepare_out_dir(out, overwrite)
     per_seed = train.num_updates * train.steps_per_update
     spread = f", spread weight {spread_weight:g}" if spread_target else ""
+    from qd_core.descriptors import resolve_shaping
+
     console.print(f"training {len(cfg.targets)} seeds from {init_policy} for {per_seed:,} "
-                  f"env steps each (all at once), shaping weight {weight:g}{spread}; "
-                  f"writing to {out}")
+                  f"env steps each (all at once), "
+                  f"{resolve_shaping(cfg.shaping, cfg.descriptors)} shaping, weight "
+                  f"{weight:g}{spread}; writing to {out}")
     rows = _seeds_with_progress(cfg, out, per_seed * len(cfg.targets))
     for r in rows:
         console.print(_seed_line(r, cfg))

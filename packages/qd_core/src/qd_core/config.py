@@ -15,8 +15,9 @@ DEFAULT_TARGETS: tuple[float, ...] = (0.0, 0.15, 0.6, 0.9)
 
 # How a seed's shaping bonus measures its distance to a target (qd_core.shaping): "step"
 # compares each step's value with the target, "episode" rewards each step by how much it
-# brings the episode's running value closer to it.
-SHAPINGS = ("step", "episode")
+# brings the episode's running value closer to it, "auto" takes what the descriptors ask
+# for (qd_core.descriptors.resolve_shaping: "step" on the thesis' two).
+SHAPINGS = ("auto", "step", "episode")
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class SeedsConfig:
     # What `targets` and `spread_targets` aim at: the first and the second of these
     # descriptors, each target in its [0, 1] units (growth shapes toward its run's cells).
     descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
-    shaping: str = "step"  # one of SHAPINGS
+    shaping: str = "auto"  # one of SHAPINGS
 
     def __post_init__(self):  # JSON gives lists
         object.__setattr__(self, "targets", tuple(map(float, self.targets)))
@@ -412,6 +413,7 @@ class GrowthConfig:
         d.setdefault("consolidate_from", 0.0)  # ... and aimed at no team's own cell
         d.setdefault("aim_high", "")  # ... and at the whole frontier
         seeds = dict(d.pop("seeds"))
+        seeds.setdefault("shaping", "step")  # ... and shaped every step
         seeds["train"] = PretrainConfig.from_dict(seeds["train"])
         return cls(seeds=SeedsConfig(**seeds), evolve=EvolveConfig.from_dict(d.pop("evolve")),
                    **d)

@@ -112,6 +112,10 @@ class Descriptor:
     # measured for it on the state *after* the step, one of the step's actions or damage
     # on the step itself (qd_core.shaping).
     shaped_after: bool = False
+    # What `--shaping auto` shapes a seed toward it by (qd_core.shaping): "episode" for a
+    # descriptor whose step value is mostly 0 or 1 (a share of steps, or of one step's
+    # damage), which per-step shaping pulls away from any target between the two.
+    shaping: str = "step"
 
 
 def _centroid(positions: jax.Array, mask: jax.Array) -> jax.Array:
@@ -219,13 +223,13 @@ DESCRIPTORS: dict[str, Descriptor] = {d.name: d for d in (
                f"how far the foremost ally leads the others in the first {EARLY_STEPS} steps",
                shaped_after=True),
     Descriptor("front_damage_share", "front damage share", 0.0, 1.0, _front_damage_share,
-               "share of the allies' damage taken by the foremost ally"),
+               "share of the allies' damage taken by the foremost ally", shaping="episode"),
     Descriptor("melee_flank", "melee flank", 0.0, 0.3, _melee_flank,
                "share of the fighting steps on which a melee ally flanks the enemy",
-               shaped_after=True),
+               shaped_after=True, shaping="episode"),
     Descriptor("lead_damage_share", "lead damage share", 0.0, 1.0, _lead_damage_share,
                f"share of the first {EARLY_STEPS} steps' damage taken by an ally "
-               f"{TANK_LEAD:g} ahead of the others"),
+               f"{TANK_LEAD:g} ahead of the others", shaping="episode"),
 )}
 
 
@@ -290,6 +294,14 @@ def descriptor_label(name: str) -> str:
 def axis_title(name: str, low: float, high: float) -> str:
     """A heat map's axis title: the descriptor and the raw range its bins cover."""
     return f"{descriptor_label(name)} ({low:g} to {high:g})"
+
+
+def resolve_shaping(shaping: str, specs: Sequence[DescriptorSpec]) -> str:
+    """The shaping a seed over `specs` trains with: `shaping` itself, or for "auto"
+    "episode" if one of the descriptors asks for it (`Descriptor.shaping`), else "step"."""
+    if shaping != "auto":
+        return shaping
+    return "episode" if any(DESCRIPTORS[s.name].shaping == "episode" for s in specs) else "step"
 
 
 def describe(specs: Sequence[DescriptorSpec]) -> str:
@@ -361,4 +373,4 @@ def descriptors_from_sums(sums, specs: Sequence[DescriptorSpec]) -> jax.Array:
 
 __all__ = ["DEFAULT_DESCRIPTORS", "DESCRIPTORS", "SPREAD_SCALE", "Descriptor", "DescriptorSpec", "Measure",
            "StepView", "UnknownDescriptorError", "check_descriptors", "describe",
-           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "mapped_ratio", "step_sums", "parse_descriptors"]
+           "axis_title", "descriptor_label", "descriptors_from_sums", "episode_measures", "mapped_ratio", "resolve_shaping", "step_sums", "parse_descriptors"]

@@ -16,10 +16,12 @@ own measure and mapped by its range (qd_core.descriptors.step_sums). Short runs 
 steps, weights 0.05 to 0.25) lowered the win rate without moving the spread; what longer
 runs do is in docs/repertoire.md.
 
-That is "step" shaping (the default, which made the bundled seeds). `SeedsConfig.shaping =
-"episode"` rewards each step instead by how much it brings the episode's running value of
-each descriptor closer to its target (`episode_bonus`): the pull a descriptor that is 0 or 1
-on each step, such as melee_flank, needs to settle between the two.
+That is "step" shaping (what made the bundled seeds). `SeedsConfig.shaping = "episode"`
+rewards each step instead by how much it brings the episode's running value of each
+descriptor closer to its target (`episode_bonus`): the pull a descriptor that is 0 or 1 on
+each step, such as melee_flank, needs to settle between the two. "auto", the default, is
+"episode" where one of the run's descriptors asks for it (`Descriptor.shaping`), else
+"step".
 
 The QD emitter's aimed offspring (qd_core.aiming) get the same bonus on replayed episodes,
 from their stored actions and world states (`stored_behaviour_bonus`).
@@ -60,7 +62,7 @@ from qmix_rl.rollout import (
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
 from qd_core.config import DEFAULT_DESCRIPTORS, SHAPINGS, DescriptorSpec, SeedsConfig
-from qd_core.descriptors import SPREAD_SCALE, mapped_ratio, step_sums
+from qd_core.descriptors import SPREAD_SCALE, mapped_ratio, resolve_shaping, step_sums
 from qd_core.scoring import descriptors_from_stats, measured_rollout
 
 class ShapedState(NamedTuple):
@@ -158,12 +160,12 @@ class ShapedTeamEnv(TeamEnv):
 
     def __init__(self, scenario: str,
                  descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS,
-                 shaping: str = "step"):
+                 shaping: str = "auto"):
         super().__init__(scenario)
         if shaping not in SHAPINGS:
             raise ValueError(f"unknown shaping {shaping!r}; choose one of {SHAPINGS}")
         self.descriptors = tuple(descriptors)
-        self.shaping = shaping
+        self.shaping = resolve_shaping(shaping, self.descriptors)
         self._sums = step_sums(self.descriptors, self.env, self.num_agents)
 
     def reset(self, key: jax.Array):
