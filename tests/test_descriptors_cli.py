@@ -50,8 +50,13 @@ def test_the_run_records_its_descriptors_and_keeps_them_on_resume(chosen_run):
                      "movement_share,ally_spread")
     assert changed.exit_code == 2
     assert "--descriptors cannot be changed on --resume" in " ".join(changed.output.split())
-    more = invoke("evolve", "--resume", chosen_run, "--total-steps", 4 * 2 * 4 * 100)
+    more = invoke("evolve", "--resume", chosen_run, "--total-steps", 4 * 2 * 4 * 100,
+                  "--placement-envs", 8)  # placing the teams at the end changes no iteration
     assert more.exit_code == 0, more.output
+    assert "Placed where they play:" in more.output
+    placed = pd.read_csv(chosen_run / "placement.csv")
+    assert set(placed.columns) >= {"played_cell", "movement_share", "melee_depth"}
+    assert placed["played_cell"].between(0, 11).all()  # the run's own 4 x 3 grid
     assert json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"] == (
         recorded)
 

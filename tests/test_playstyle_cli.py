@@ -203,6 +203,7 @@ minibatch_episodes = 4
 buffer_episodes = 64
 checkpoint_every = 2
 chunk_iterations = 2
+placement_envs = 8
 
 [reevaluate]
 all_cells = true
@@ -247,8 +248,21 @@ def test_run_pipeline_end_to_end(pipeline):
     table = pd.read_csv(out / "evolve" / "reevaluation.csv", keep_default_na=False)
     from qd_core.repertoire import load_repertoire
 
-    assert sorted(table["cell"]) == sorted(load_repertoire(out / "evolve").cells())
+    rep = load_repertoire(out / "evolve")
+    assert sorted(table["cell"]) == sorted(rep.cells())
     assert (table["episodes"] == 16).all()
+    # The repertoire is where the elites and the seed policies play on the placement's
+    # battles: one team per played cell, the one that won most (then the higher fitness).
+    placement = pd.read_csv(out / "evolve" / "placement.csv", keep_default_na=False)
+    seeds_dir = str(out / "seeds")
+    assert list(placement[placement["stored_cell"] == -1]["label"]) == [
+        str(out / "pretrain" / "policy.safetensors"), f"{seeds_dir} #0", f"{seeds_dir} #1"]
+    assert (placement["stored_cell"] >= 0).sum() >= 1  # MAP-Elites' elites are there too
+    best = placement.sort_values(["win_rate", "fitness", "team"],
+                                 ascending=[False, False, True]).drop_duplicates("played_cell")
+    assert sorted(rep.cells()) == sorted(best["played_cell"])
+    for r in best.to_dict("records"):
+        np.testing.assert_allclose(rep.fitness[r["played_cell"]], r["fitness"], rtol=1e-5)
     assert "strong cells (win rate >= 80%, each team in the cell where it plays;" in " ".join(
         result.output.split())
     assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1

@@ -25,7 +25,9 @@ from qmix_rl.config import NetworkConfig
 # Defaults live in the config dataclasses; the options only show them.
 _D, _E, _N = EvolveConfig(), EmitterConfig(), NetworkConfig()
 # On --resume the run's own config.json fixes every option but these.
-_FREE_ON_RESUME = ("total_steps", "resume", *DEVICE_OPTIONS)
+# What --resume may change: how long the search runs, and where its end places the teams
+# (the placement changes no iteration of the search).
+_FREE_ON_RESUME = ("total_steps", "placement_envs", "resume", *DEVICE_OPTIONS)
 
 
 class EvolveOptions:
@@ -46,6 +48,11 @@ class EvolveOptions:
     confirm_envs = Annotated[int, typer.Option(
         help=("Fresh envs an offspring that would take a cell is scored on again before it is "
               "added, judged on the mean of both scores (0: never, as the thesis)."))]
+    placement_envs = Annotated[int, typer.Option(
+        help=("When the run ends, play every elite and every seed policy on this many fresh "
+              "battles and keep one team per cell where they play, the stronger, so that no "
+              "strong team a luckier offspring displaced is lost (0: MAP-Elites' grid as it "
+              "is, the thesis)."))]
     descriptors = Annotated[str, typer.Option(
         help=("The grid's two axes, name[:low:high][:bins] each, comma-separated (a range "
               "defaults to the descriptor's own, bins to 10); the descriptors and their "
@@ -126,6 +133,7 @@ def evolve(
     rescore_every: EvolveOptions.rescore_every = _D.rescore_every,
     rescore_envs: EvolveOptions.rescore_envs = _D.rescore_envs,
     confirm_envs: EvolveOptions.confirm_envs = _D.confirm_envs,
+    placement_envs: EvolveOptions.placement_envs = _D.placement_envs,
     descriptors: EvolveOptions.descriptors = DEFAULT_DESCRIPTOR_TEXT,
     batch_size: EvolveOptions.batch_size = _E.batch_size,
     pg_offspring: EvolveOptions.pg_offspring = _E.pg_offspring,
@@ -183,7 +191,9 @@ def evolve(
         f"done: {summary['iteration']:,} iterations, {summary['env_steps']:,} env steps in "
         f"{summary['wall_time']:.0f} s; coverage {final['coverage']:.0f}%, max fitness "
         f"{final['max_fitness']:.3f}, QD score {final['qd_score']:.2f}. "
-        f"Repertoire: {summary['repertoire']}"
+        + (f"Placed where they play: {summary['placed_cells']} cells. "
+           if summary.get("placed_cells") is not None else "")
+        + f"Repertoire: {summary['repertoire']}"
     )
 
 
@@ -205,13 +215,16 @@ def _plan(ctx: typer.Context, mesh):
         if o["resume"] is not None:
             if given := flags_given(ctx, [n for n in ctx.params if n not in _FREE_ON_RESUME]):
                 raise CliError(f"{given} cannot be changed on --resume: the run's own "
-                               f"config.json fixes them (only --total-steps may extend it)")
+                               f"config.json fixes them (only --total-steps may extend it, "
+                               f"and --placement-envs place its teams)")
             out = Path(o["resume"])
             cfg, run_config = read_run_config(out)
             if not (out / RUN_STATE_FILE).is_file():
                 raise CliError(f"{out} has no {RUN_STATE_FILE} to resume from")
             if on_command_line(ctx, "total_steps"):
                 cfg = replace(cfg, total_steps=steps)
+            if on_command_line(ctx, "placement_envs"):
+                cfg = replace(cfg, placement_envs=o["placement_envs"])
             seed_refs = run_config.get("seed_policies", [])
         else:
             check_scenario(o["scenario"])
@@ -250,7 +263,7 @@ def _new_config(o: dict, steps: int, network: NetworkConfig) -> EvolveConfig:
         descriptors=parse_descriptors(o["descriptors"]),
         **{k: o[k] for k in ("scenario", "num_envs", "random_init", "seed", "checkpoint_every",
                              "rescore_every", "rescore_envs", "confirm_envs",
-                             "chunk_iterations")})
+                             "placement_envs", "chunk_iterations")})
 
 
 def _banner(cfg: EvolveConfig, seed_refs, resume: bool, where: str, out: Path) -> str:
@@ -271,6 +284,8 @@ def _banner(cfg: EvolveConfig, seed_refs, resume: bool, where: str, out: Path) -
         + (f"every elite re-scored on {cfg.rescore_envs} envs every {cfg.rescore_every} it, "
            if cfg.rescore_every else "")
         + (f"entrants confirmed on {cfg.confirm_envs} more envs, " if cfg.confirm_envs else "")
+        + (f"at the end every elite and seed placed on {cfg.placement_envs} fresh battles, "
+           if cfg.placement_envs else "")
         + f"seeds: {', '.join(seed_refs) or 'none'}, on {where}; writing to {out}")
 
 

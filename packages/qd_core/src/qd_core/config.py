@@ -194,6 +194,12 @@ class EvolveConfig:
     confirm_envs: int = 0
     # The grid's two axes (qd_core.descriptors); fitness is eq 3.2 whatever they are.
     descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
+    # > 0: when the run ends, every elite and every seed policy plays this many fresh
+    # battles, and the repertoire written keeps one team per cell where they play, the
+    # stronger (qd_core.placement): a strong team that a luckier, weaker offspring displaced
+    # from its stored cell is kept. The run state keeps MAP-Elites' own grid. 0: the
+    # repertoire is MAP-Elites' grid as it is (the thesis).
+    placement_envs: int = 0
     seed: int = 0
     checkpoint_every: int = 100  # iterations between saves of the full run state
     chunk_iterations: int = 10  # iterations per compiled call (progress granularity)
@@ -216,6 +222,8 @@ class EvolveConfig:
         from qd_core.descriptors import check_descriptors
         from smax_runtime.env import check_scenario
 
+        if self.placement_envs < 0:
+            raise ValueError(f"placement_envs must be >= 0 (0: none), got {self.placement_envs}")
         check_scenario(self.scenario)
         check_descriptors(self.descriptors)
         e = self.emitter

@@ -48,22 +48,23 @@ import json
 import shutil
 import time
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from pathlib import Path
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, GrowthConfig
-from qd_core.grid import GRID_SHAPE, GridShape, cell_index, grid_centroids, grid_shape
+from qd_core.config import GrowthConfig
+from qd_core.grid import GRID_SHAPE, GridShape, grid_centroids, grid_shape
 from qd_core.repertoire import (
     REPERTOIRE_FILE, RUN_STATE_FILE, Repertoire, RepertoireError, load_repertoire,
     read_run_state_info,
 )
-from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution
-from qd_core.scoring import descriptors_from_stats, fitness_from_stats, measured_rollout
+from qd_core.placement import (
+    PLACEMENT_FILE, PlacedTeam, place_teams, placed_repertoire, placement_columns,
+    placement_key, played_view, write_placed_repertoire,
+)
+from qd_core.run import CONFIG_FILE, load_seed_policies, run_evolution, seed_labels
 from qmix_rl.config import NetworkConfig
 from smax_runtime.env import TeamEnv
 from qmix_rl.checkpoint import params_to_tensors, tensors_to_params
@@ -71,36 +72,16 @@ from smax_runtime.fileio import (
     FileFormatError, atomic_write_bytes, atomic_write_csv, atomic_write_text, load_safetensors,
     save_safetensors,
 )
-from qmix_rl.networks import TeamNetworks, TeamParams
+from qmix_rl.networks import TeamParams
 
 GROW_STATE_FILE = "grow_state.json"
 LINEAGE_FILE = "lineage.csv"
-PLACEMENT_FILE = "placement.csv"
 POPULATION_FILE = "population.safetensors"
 SEED_PLACEMENT_FILE = "seed_placement.csv"
 TARGETS_FILE = "targets.csv"
-# Placement keys are folded away from every other stream, so its battles are fresh.
-PLACEMENT_STREAM = 0x9A0
 
 
 # --- placement and targets (pure, on numpy) -------------------------------------------------
-
-@dataclass(frozen=True)
-class PlacedTeam:
-    team: int  # index in the round's team list
-    label: str
-    stored_cell: int  # -1 for a team not yet in a repertoire
-    played_cell: int
-    win_rate: float
-    fitness: float
-    descriptor: tuple[float, float]  # the run's two descriptors on the placement's battles
-
-    def row(self, names: Sequence[str]) -> dict:
-        """Its row of placement.csv, whose descriptor columns are named `names`."""
-        return dict(zip(placement_columns(names), (
-            self.team, self.label, self.stored_cell, self.played_cell, self.win_rate,
-            self.fitness, *self.descriptor)))
-
 
 # A target is reached either from a strong neighbour, which the shaping moves a cell, or,
 # where a weaker team already plays there, by that team trained toward its own cell: it
@@ -116,14 +97,6 @@ class Target:
     goal: tuple[float, float]  # the shaping targets, one per descriptor
     attempt: int  # 1 for a cell's first try
     aim: str = AIM_NEIGHBOUR  # or AIM_OWN_CELL
-
-
-def played_view(placed: Sequence[PlacedTeam]) -> dict[int, PlacedTeam]:
-    """One team per played cell: the highest win rate, then fitness, then lowest index."""
-    best: dict[int, PlacedTeam] = {}
-    for t in sorted(placed, key=lambda t: (-t.win_rate, -t.fitness, t.team)):
-        best.setdefault(t.played_cell, t)
-    return best
 
 
 def neighbours(cell: int, grid_shape: GridShape = GRID_SHAPE) -> list[tuple[int, bool]]:
@@ -199,48 +172,6 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     return targets
 
 
-# --- the compiled placement ---------------------------------------------------------------
-
-@lru_cache(maxsize=4)
-def _placement_fn(scenario: str, network: NetworkConfig, num_envs: int,
-                  descriptors: tuple[DescriptorSpec, ...]):
-    team_env = TeamEnv(scenario)
-    nets = TeamNetworks(team_env.spec, network)
-
-    def one(params, key):
-        stats = measured_rollout(team_env, nets, params, key, num_envs, descriptors).stats
-        return (jnp.mean(stats.won), fitness_from_stats(stats, team_env.spec.num_agents),
-                descriptors_from_stats(stats, descriptors))
-
-    # Every team plays the same keys, so their differences are the policies'.
-    return jax.jit(lambda stacked, key: jax.lax.map(lambda p: one(p, key), stacked))
-
-
-def placement_key(seed: int, r: int) -> jax.Array:
-    """The key of round `r`'s placement battles."""
-    return jax.random.fold_in(jax.random.PRNGKey(seed), PLACEMENT_STREAM + r)
-
-
-def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequence[int],
-                scenario: str, network: NetworkConfig, num_envs: int, key,
-                descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
-                ) -> list[PlacedTeam]:
-    """Play every team on the same `num_envs` fresh envs; padded to a multiple of 8 teams so
-    that rounds of nearby sizes share one compiled program."""
-    n = len(teams)
-    padded = list(teams) + [teams[0]] * (-n % 8)
-    stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
-                           *padded)
-    won, fitness, desc = jax.device_get(
-        _placement_fn(scenario, network, num_envs, tuple(descriptors))(stacked, key))
-    cells = np.asarray(cell_index(jnp.asarray(desc[:n]), grid_shape(descriptors)))
-    return [PlacedTeam(i, labels[i], int(stored[i]), int(cells[i]), float(won[i]),
-                       float(fitness[i]), (float(desc[i, 0]), float(desc[i, 1])))
-            for i in range(n)]
-
-
-# --- a growth run on disk -------------------------------------------------------------------
-
 @dataclass
 class GrowthProgress:
     round: int  # 0-based
@@ -302,12 +233,6 @@ def _read_population(rdir: Path) -> tuple[list[TeamParams], list[str]]:
     stacked = tensors_to_params({k[len("team/"):]: v for k, v in tensors.items()
                                  if k.startswith("team/")})
     return [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(labels))], labels
-
-
-# placement.csv's and targets.csv's columns, with the descriptor columns named after the
-# run's descriptors `names`.
-def placement_columns(names: Sequence[str]) -> tuple[str, ...]:
-    return ("team", "label", "stored_cell", "played_cell", "win_rate", "fitness", *names)
 
 
 def target_columns(names: Sequence[str]) -> tuple[str, ...]:
@@ -400,11 +325,7 @@ def starting_teams(refs: Sequence[str]):
 
     first = load_policy_checkpoint(policy_files(refs[0])[0])
     teams, network = load_seed_policies(refs, first.spec.scenario, first.network)
-    labels = []
-    for ref in refs:
-        files = policy_files(ref)
-        labels += [str(ref)] if len(files) == 1 else [f"{ref} #{i}" for i in range(len(files))]
-    return teams, network, labels, first.spec.scenario
+    return teams, network, seed_labels(refs), first.spec.scenario
 
 
 class _Growth:
@@ -622,40 +543,11 @@ def _write_played_repertoire(out: Path, cfg: GrowthConfig, last: int, labels: li
     would place them on), each in the cell where it plays with the fitness and descriptors
     of those battles, the stronger of two kept, so that no team the last round's search
     displaced from its stored cell is lost."""
-    from qd_core.plots import grid_axes, plot_heatmap
-    from qd_core.repertoire import save_repertoire
-
     teams, team_labels, stored = _round_teams(out, last + 1, initial, labels)
-    descriptors = cfg.evolve.descriptors
-    names = [d.name for d in descriptors]
-    placed = place_teams(teams, team_labels, stored, cfg.evolve.scenario, cfg.evolve.network,
-                         cfg.placement_envs, placement_key(cfg.seed, last + 1), descriptors)
-    atomic_write_csv(out / PLACEMENT_FILE, placement_columns(names),
-                     [p.row(names) for p in placed])
-    rep = placed_repertoire(teams, placed, load_repertoire(round_dir(out, last) / "evolve"))
-    save_repertoire(out / REPERTOIRE_FILE,
-                    _Cells(rep.genotypes, rep.fitness, rep.descriptor, rep.centroid),
-                    rep.spec, rep.network, rep.config)
-    plot_heatmap(out / "heatmap.png", rep.fitness,
-                 f"growth, {last + 1} rounds: each team in the cell where it plays",
-                 grid_axes(descriptors), grid_shape(descriptors))
-
-
-def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],
-                      template: Repertoire) -> Repertoire:
-    """A repertoire holding, in every cell where one of `placed` plays, the strongest of
-    them there (`played_view`) with the fitness and descriptors of its placement; the grid,
-    team spec, network and config are `template`'s."""
-    fitness = np.full(template.fitness.shape, -np.inf, np.float32)
-    descriptors = np.zeros(template.descriptor.shape, np.float32)
-    genotypes = jax.tree.map(np.zeros_like, template.genotypes)
-    for cell, team in played_view(placed).items():
-        fitness[cell] = team.fitness
-        descriptors[cell] = team.descriptor
-        for leaf, value in zip(jax.tree.leaves(genotypes), jax.tree.leaves(teams[team.team])):
-            leaf[cell] = np.asarray(value)
-    return replace(template, genotypes=genotypes, fitness=fitness, descriptor=descriptors,
-                   path=None)
+    write_placed_repertoire(out, teams, team_labels, stored,
+                            load_repertoire(round_dir(out, last) / "evolve"),
+                            cfg.placement_envs, placement_key(cfg.seed, last + 1),
+                            f"growth, {last + 1} rounds: each team in the cell where it plays")
 
 
 def round_repertoire(out: Path, r: int) -> Repertoire:
@@ -670,15 +562,6 @@ def round_repertoire(out: Path, r: int) -> Repertoire:
     placed = _read_placements([following if following.is_file() else out / PLACEMENT_FILE],
                               team_labels, [d.name for d in cfg.evolve.descriptors])
     return placed_repertoire(teams, placed, load_repertoire(round_dir(out, r) / "evolve"))
-
-
-class _Cells(NamedTuple):
-    """The fields `save_repertoire` reads, as QDax's repertoire names them."""
-
-    genotypes: TeamParams
-    fitnesses: np.ndarray
-    descriptors: np.ndarray
-    centroids: np.ndarray
 
 
 def write_lineage(out: Path, last: int, network: NetworkConfig, labels: list[str],

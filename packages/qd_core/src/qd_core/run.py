@@ -7,6 +7,9 @@ Files in the run directory (all written atomically):
   run_state.safetensors    everything needed to resume (repertoire, emitter state, replay
                            buffer, PRNG key, iteration, metrics), every `checkpoint_every`
   heatmap.png, curves.png  fitness over the grid; coverage, max fitness, QD score vs env steps
+  placement.csv            with `placement_envs`: every elite and seed policy on the fresh
+                           battles that placed them (qd_core.placement); the repertoire is
+                           then one team per cell where they play, written when the run ends
 
 Resuming from `run_state.safetensors` replays the same PRNG stream from the saved key, so a
 killed and resumed run ends with the same repertoire as an uninterrupted one, on any number
@@ -205,11 +208,42 @@ class _Evolution:
         self.checkpoint()
         self.figures()
 
+    def place(self) -> int:
+        """Write the repertoire where the teams play (`EvolveConfig.placement_envs`): the
+        elites of MAP-Elites' grid, held in memory (the file may already be a placed one),
+        and the seed policies, on fresh battles. Returns the cells it fills."""
+        from qd_core.placement import run_placement_key, write_placed_repertoire
+        from qd_core.repertoire import Repertoire
+
+        rep = jax.device_get(self.repertoire)
+        archive = Repertoire(jax.tree.map(np.asarray, rep.genotypes), np.asarray(rep.fitnesses),
+                             np.asarray(rep.descriptors), np.asarray(rep.centroids), self.spec,
+                             self.cfg.network, self.run_config, "")
+        cells = [int(c) for c in np.flatnonzero(archive.filled)]
+        seeds, _ = load_seed_policies(self.seed_refs, self.cfg.scenario, self.cfg.network)
+        labels = [f"cell {c}" for c in cells] + seed_labels(self.seed_refs)
+        placed = write_placed_repertoire(
+            self.out, [archive.elite(c) for c in cells] + list(seeds), labels,
+            cells + [-1] * len(seeds), archive, self.cfg.placement_envs,
+            run_placement_key(self.cfg.seed),
+            f"MAP-Elites on {self.cfg.scenario}: each team where it plays "
+            f"({self.cfg.placement_envs} fresh battles)")
+        return int(placed.filled.sum())
+
     def progress(self, due: bool, rate: float) -> EvolveProgress:
         last, it, per = self.rows[-1], self.iteration, self.per_iteration
         return EvolveProgress(it, self.total, it * per, self.total * per, rate,
                               last["coverage"], last["max_fitness"], last["qd_score"],
                               due and self.writer)
+
+
+def seed_labels(refs: Sequence[str]) -> list[str]:
+    """One label per seed team of `refs`: the reference, numbered within a directory."""
+    labels = []
+    for ref in refs:
+        files = policy_files(ref)
+        labels += [str(ref)] if len(files) == 1 else [f"{ref} #{i}" for i in range(len(files))]
+    return labels
 
 
 def run_evolution(
@@ -241,11 +275,14 @@ def run_evolution(
         on_progress(run.progress(due, meter.rate(done)))
 
     run_chunks(schedule, run.iteration, run.advance, run.at_checkpoint, after_chunk)
-    if run.writer and not (out / "heatmap.png").exists():
+    placed = None
+    if cfg.placement_envs and run.writer:
+        placed = run.place()
+    elif run.writer and not (out / "heatmap.png").exists():
         run.figures()  # a run that needed no chunk (resumed when already complete)
     it = run.iteration
     return dict(iteration=it, env_steps=it * run.per_iteration, wall_time=run.wall(),
-                final=run.rows[-1], repertoire=str(out / REPERTOIRE_FILE))
+                final=run.rows[-1], repertoire=str(out / REPERTOIRE_FILE), placed_cells=placed)
 
 
 __all__ = ["run_evolution", "load_seed_policies", "seeds_and_network", "read_run_config", "EvolveProgress",
