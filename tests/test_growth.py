@@ -436,3 +436,36 @@ def test_the_budget_counts_the_longest_round_so_far():
 
     assert _longest_round({}) == 0.0  # the first round always starts
     assert _longest_round({"round_ended_s": {"0": 600.0, "1": 1500.0, "2": 2000.0}}) == 900.0
+
+
+
+def test_placement_keeps_the_strongest_team_per_played_cell_and_with_keep_stored_the_rest():
+    """Cells 0..3 of an archive holding A, B, C in cells 0, 1, 2. All three play in cell 1,
+    where B, stored there, wins most; a seed plays in 3. Growth's placement keeps B and the
+    seed. Evolve's (`keep_stored`) also keeps A and C in their stored cells, where no placed
+    team plays: on other battles they may well play there."""
+    from qd_core.placement import placed_repertoire
+    from qd_core.repertoire import Repertoire
+
+    archive = Repertoire({"w": np.array([[0.0], [1.0], [2.0], [9.0]], np.float32)},
+                         np.array([2.0, 2.1, 1.9, -np.inf], np.float32),
+                         np.full((4, 2), 0.5, np.float32), np.zeros((4, 2), np.float32),
+                         None, None, {}, "")
+    a, b, c, seed = ({"w": np.array([v], np.float32)} for v in (0.0, 1.0, 2.0, 7.0))
+    placed = [team(0, 1, 0.85, stored=0), team(1, 1, 0.9, stored=1),
+              team(2, 1, 0.7, stored=2), team(3, 3, 0.95)]
+    plain = placed_repertoire([a, b, c, seed], placed, archive)
+    assert np.flatnonzero(np.isfinite(plain.fitness)).tolist() == [1, 3]
+    assert plain.genotypes["w"][[1, 3], 0].tolist() == [1.0, 7.0]
+    np.testing.assert_allclose(plain.fitness[1], 0.9)  # the placement's fitness
+    kept = placed_repertoire([a, b, c, seed], placed, archive, keep_stored=True)
+    assert np.flatnonzero(np.isfinite(kept.fitness)).tolist() == [0, 1, 2, 3]
+    assert kept.genotypes["w"][:, 0].tolist() == [0.0, 1.0, 2.0, 7.0]
+    np.testing.assert_allclose(kept.fitness[[0, 2]], [2.0, 1.9])  # the archive's own
+    # A team that wins a cell away from its stored one leaves the stored one: A wins cell 1,
+    # its cell 0 empties, and B, which lost cell 1, has no cell of its own left.
+    placed = [team(0, 1, 0.95, stored=0), team(1, 1, 0.9, stored=1),
+              team(2, 2, 0.7, stored=2), team(3, 3, 0.5)]
+    kept = placed_repertoire([a, b, c, seed], placed, archive, keep_stored=True)
+    assert np.flatnonzero(np.isfinite(kept.fitness)).tolist() == [1, 2, 3]
+    assert kept.genotypes["w"][1:, 0].tolist() == [0.0, 2.0, 7.0]

@@ -252,7 +252,8 @@ def test_run_pipeline_end_to_end(pipeline):
     assert sorted(table["cell"]) == sorted(rep.cells())
     assert (table["episodes"] == 16).all()
     # The repertoire is where the elites and the seed policies play on the placement's
-    # battles: one team per played cell, the one that won most (then the higher fitness).
+    # battles: one team per played cell, the one that won most (then the higher fitness);
+    # an elite that lost where it plays stays in its stored cell if no team plays there.
     placement = pd.read_csv(out / "evolve" / "placement.csv", keep_default_na=False)
     seeds_dir = str(out / "seeds")
     assert list(placement[placement["stored_cell"] == -1]["label"]) == [
@@ -260,9 +261,11 @@ def test_run_pipeline_end_to_end(pipeline):
     assert (placement["stored_cell"] >= 0).sum() >= 1  # MAP-Elites' elites are there too
     best = placement.sort_values(["win_rate", "fitness", "team"],
                                  ascending=[False, False, True]).drop_duplicates("played_cell")
-    assert sorted(rep.cells()) == sorted(best["played_cell"])
+    assert set(best["played_cell"]) <= set(rep.cells())
     for r in best.to_dict("records"):
         np.testing.assert_allclose(rep.fitness[r["played_cell"]], r["fitness"], rtol=1e-5)
+    losers = placement[~placement["team"].isin(best["team"])]
+    assert set(rep.cells()) - set(best["played_cell"]) <= set(losers["stored_cell"])
     assert "strong cells (win rate >= 80%, each team in the cell where it plays;" in " ".join(
         result.output.split())
     assert len(list((out / "evolve" / "gifs").glob("cell_*.gif"))) == 1

@@ -196,9 +196,10 @@ class EvolveConfig:
     descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS
     # > 0: when the run ends, every elite and every seed policy plays this many fresh
     # battles, and the repertoire written keeps one team per cell where they play, the
-    # stronger (qd_core.placement): a strong team that a luckier, weaker offspring displaced
-    # from its stored cell is kept. The run state keeps MAP-Elites' own grid. 0: the
-    # repertoire is MAP-Elites' grid as it is (the thesis).
+    # stronger, and every other elite in its stored cell where no team plays
+    # (qd_core.placement): a strong team that a luckier, weaker offspring displaced from its
+    # stored cell is kept. The run state keeps MAP-Elites' own grid. 0: the repertoire is
+    # MAP-Elites' grid as it is (the thesis).
     placement_envs: int = 0
     seed: int = 0
     checkpoint_every: int = 100  # iterations between saves of the full run state

@@ -102,14 +102,27 @@ def place_teams(teams: Sequence[TeamParams], labels: Sequence[str], stored: Sequ
 
 
 def placed_repertoire(teams: Sequence[TeamParams], placed: Sequence[PlacedTeam],
-                      template: Repertoire) -> Repertoire:
+                      template: Repertoire, keep_stored: bool = False) -> Repertoire:
     """A repertoire holding, in every cell where one of `placed` plays, the strongest of
     them there (`played_view`) with the fitness and descriptors of its placement; the grid,
-    team spec, network and config are `template`'s."""
-    fitness = np.full(template.fitness.shape, -np.inf, np.float32)
-    descriptors = np.zeros(template.descriptor.shape, np.float32)
-    genotypes = jax.tree.map(np.zeros_like, template.genotypes)
-    for cell, team in played_view(placed).items():
+    team spec, network and config are `template`'s.
+
+    With `keep_stored` (`template` the grid the teams were stored in), a cell where none of
+    them plays keeps `template`'s team, if that team is not placed elsewhere: a team that
+    lost the cell where it played to a stronger one stays in its stored cell rather than
+    being dropped, since on other battles it may well play there."""
+    view = played_view(placed)
+    if keep_stored:
+        fitness, descriptors = template.fitness.copy(), template.descriptor.copy()
+        genotypes = jax.tree.map(np.array, template.genotypes)
+        moved = {t.stored_cell for t in view.values() if t.stored_cell >= 0}
+        for cell in moved - set(view):  # its team now holds the cell where it plays
+            fitness[cell] = -np.inf
+    else:
+        fitness = np.full(template.fitness.shape, -np.inf, np.float32)
+        descriptors = np.zeros(template.descriptor.shape, np.float32)
+        genotypes = jax.tree.map(np.zeros_like, template.genotypes)
+    for cell, team in view.items():
         fitness[cell] = team.fitness
         descriptors[cell] = team.descriptor
         for leaf, value in zip(jax.tree.leaves(genotypes), jax.tree.leaves(teams[team.team])):
@@ -134,11 +147,11 @@ def run_placement_key(seed: int) -> jax.Array:
 
 def write_placed_repertoire(out: Path, teams: Sequence[TeamParams], labels: Sequence[str],
                             stored: Sequence[int], template: Repertoire, num_envs: int,
-                            key, title: str) -> Repertoire:
+                            key, title: str, keep_stored: bool = False) -> Repertoire:
     """Place `teams` (labelled, `stored` their stored cells or -1) on `num_envs` fresh
     battles in `template`'s grid and write into `out` placement.csv, the repertoire holding
     one team per cell where they play (`placed_repertoire`; `template`'s spec, network and
-    config) and its fitness heat map, titled `title`."""
+    config; `keep_stored` as there) and its fitness heat map, titled `title`."""
     from qd_core.plots import grid_axes, plot_heatmap
 
     specs = template.descriptor_specs
@@ -147,7 +160,7 @@ def write_placed_repertoire(out: Path, teams: Sequence[TeamParams], labels: Sequ
                          num_envs, key, specs)
     atomic_write_csv(out / PLACEMENT_FILE, placement_columns(names),
                      [p.row(names) for p in placed])
-    rep = placed_repertoire(teams, placed, template)
+    rep = placed_repertoire(teams, placed, template, keep_stored)
     save_repertoire(out / "repertoire.safetensors",
                     _Cells(rep.genotypes, rep.fitness, rep.descriptor, rep.centroid),
                     rep.spec, rep.network, rep.config)

@@ -211,7 +211,8 @@ class _Evolution:
     def place(self) -> int:
         """Write the repertoire where the teams play (`EvolveConfig.placement_envs`): the
         elites of MAP-Elites' grid, held in memory (the file may already be a placed one),
-        and the seed policies, on fresh battles. Returns the cells it fills."""
+        and the seed policies, on fresh battles; an elite that loses the cell where it plays
+        stays in its stored cell if no team plays there. Returns the cells it fills."""
         from qd_core.placement import run_placement_key, write_placed_repertoire
         from qd_core.repertoire import Repertoire
 
@@ -227,7 +228,7 @@ class _Evolution:
             cells + [-1] * len(seeds), archive, self.cfg.placement_envs,
             run_placement_key(self.cfg.seed),
             f"MAP-Elites on {self.cfg.scenario}: each team where it plays "
-            f"({self.cfg.placement_envs} fresh battles)")
+            f"({self.cfg.placement_envs} fresh battles)", keep_stored=True)
         return int(placed.filled.sum())
 
     def progress(self, due: bool, rate: float) -> EvolveProgress:
