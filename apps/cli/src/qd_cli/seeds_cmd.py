@@ -91,7 +91,7 @@ def seeds(
 
     Example: qd seeds --init-policy builtin:2s3z --target 0.05 --target 0.7 --out runs/seeds
     """
-    from qd_core.descriptors import UnknownDescriptorError, parse_descriptors
+    from qd_core.descriptors import UnknownDescriptorError, parse_descriptors, resolve_shaping
     from qmix_rl.checkpoint import CheckpointError, load_policy_checkpoint
 
     with user_errors(CheckpointError, UnknownDescriptorError):
@@ -108,8 +108,6 @@ def seeds(
     out = prepare_out_dir(out, overwrite)
     per_seed = train.num_updates * train.steps_per_update
     spread = f", spread weight {spread_weight:g}" if spread_target else ""
-    from qd_core.descriptors import resolve_shaping
-
     console.print(f"training {len(cfg.targets)} seeds from {init_policy} for {per_seed:,} "
                   f"env steps each (all at once), "
                   f"{resolve_shaping(cfg.shaping, cfg.descriptors)} shaping, weight "
@@ -153,16 +151,14 @@ def _seeds_with_progress(cfg: SeedsConfig, out: Path, total: int) -> list[dict]:
 def _seed_line(r: dict, cfg: SeedsConfig) -> str:
     import jax.numpy as jnp
 
+    from qd_core.descriptors import descriptor_label
     from qd_core.grid import cell_index, grid_shape
 
     first, second = (d.name for d in cfg.descriptors)
     cell = int(cell_index(jnp.array([r[first], r[second]]), grid_shape(cfg.descriptors)))
     goal = r[f"target_{second}"]
-    second_goal = "" if goal == "" else f"target {_words(second)} {goal:g} -> "
-    return (f"seed {r['seed']}: target {_words(first)} {r[f'target_{first}']:g} -> "
-            f"{r[first]:.2f}, {second_goal}{_words(second)} {r[second]:.2f} (cell {cell}), "
-            f"test win rate {100 * r['test_win_rate']:.1f}%")
+    second_goal = "" if goal == "" else f"target {descriptor_label(second)} {goal:g} -> "
+    return (f"seed {r['seed']}: target {descriptor_label(first)} {r[f'target_{first}']:g} "
+            f"-> {r[first]:.2f}, {second_goal}{descriptor_label(second)} {r[second]:.2f} "
+            f"(cell {cell}), test win rate {100 * r['test_win_rate']:.1f}%")
 
-
-def _words(name: str) -> str:
-    return name.replace("_", " ")

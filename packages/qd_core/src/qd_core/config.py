@@ -90,7 +90,7 @@ class SeedsConfig:
         object.__setattr__(self, "descriptors", descriptor_specs(self.descriptors))
 
     def validate(self) -> None:
-        from qd_core.descriptors import check_descriptors
+        from qd_core.descriptors import check_descriptors, resolve_shaping
 
         check_descriptors(self.descriptors)
         if not self.targets:
@@ -101,9 +101,7 @@ class SeedsConfig:
                 raise ValueError(f"a target is a {first} in [0, 1], got {t}")
         if not self.weight > 0:
             raise ValueError(f"the shaping weight must be positive, got {self.weight}")
-        if self.shaping not in SHAPINGS:
-            raise ValueError(f"unknown shaping {self.shaping!r}; choose one of "
-                             + ", ".join(SHAPINGS))
+        resolve_shaping(self.shaping, self.descriptors)
         if self.spread_targets:
             if len(self.spread_targets) != len(self.targets):
                 raise ValueError(
@@ -359,7 +357,7 @@ class GrowthConfig:
         object.__setattr__(self, "init_policies", tuple(self.init_policies))
 
     def validate(self) -> None:
-        from qd_core.descriptors import check_descriptors
+        from qd_core.descriptors import check_descriptors, resolve_shaping
 
         if not self.init_policies:
             raise ValueError("give at least one starting team (--init-policy)")
@@ -387,9 +385,7 @@ class GrowthConfig:
         check_descriptors(self.evolve.descriptors)
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
             raise ValueError("the shaping weights must be positive")
-        if self.seeds.shaping not in SHAPINGS:
-            raise ValueError(f"unknown shaping {self.seeds.shaping!r}; choose one of "
-                             + ", ".join(SHAPINGS))
+        resolve_shaping(self.seeds.shaping, self.evolve.descriptors)
 
     def evolve_config(self, round_index: int, max_steps: int) -> EvolveConfig:
         """Round `round_index`'s MAP-Elites: `evolve_iterations` long, its own seed."""

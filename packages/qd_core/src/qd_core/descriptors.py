@@ -49,7 +49,7 @@ from typing import Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec
+from qd_core.config import DEFAULT_DESCRIPTORS, SHAPINGS, DescriptorSpec
 
 # SMAX discrete actions: 0-3 move, 4 stop, 5+i attack enemy i (qmix_rl.rollout).
 from qmix_rl.rollout import FIRST_ATTACK_ACTION, NUM_MOVE_ACTIONS, mean_pairwise_distance
@@ -298,7 +298,10 @@ def axis_title(name: str, low: float, high: float) -> str:
 
 def resolve_shaping(shaping: str, specs: Sequence[DescriptorSpec]) -> str:
     """The shaping a seed over `specs` trains with: `shaping` itself, or for "auto"
-    "episode" if one of the descriptors asks for it (`Descriptor.shaping`), else "step"."""
+    "episode" if one of the descriptors asks for it (`Descriptor.shaping`), else "step".
+    A name not in SHAPINGS is a ValueError."""
+    if shaping not in SHAPINGS:
+        raise ValueError(f"unknown shaping {shaping!r}; choose one of " + ", ".join(SHAPINGS))
     if shaping != "auto":
         return shaping
     return "episode" if any(DESCRIPTORS[s.name].shaping == "episode" for s in specs) else "step"

@@ -29,7 +29,7 @@ PLACEMENT_FILE = "placement.csv"
 # Placement keys are folded away from every other stream, so its battles are fresh.
 PLACEMENT_STREAM = 0x9A0
 # A `qd evolve` run's one placement, away from growth's rounds (PLACEMENT_STREAM + round).
-RUN_PLACEMENT_STREAM = 0x9A0 + 0x10000
+RUN_PLACEMENT_STREAM = PLACEMENT_STREAM + 0x10000
 
 
 @dataclass(frozen=True)

@@ -84,8 +84,9 @@ class Repertoire:
     @property
     def grid_shape(self) -> tuple[int, int]:
         """(columns, rows): the bins of the grid's two descriptors (qd_core.grid)."""
-        first, second = self.descriptor_specs
-        return (first.bins, second.bins)
+        from qd_core.grid import grid_shape
+
+        return grid_shape(self.descriptor_specs)
 
     @property
     def filled(self) -> np.ndarray:

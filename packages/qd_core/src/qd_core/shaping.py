@@ -61,7 +61,7 @@ from qmix_rl.rollout import (
 )
 from qmix_rl.train import TrainState, make_optimizer, make_pretrainer
 
-from qd_core.config import DEFAULT_DESCRIPTORS, SHAPINGS, DescriptorSpec, SeedsConfig
+from qd_core.config import DEFAULT_DESCRIPTORS, DescriptorSpec, SeedsConfig
 from qd_core.descriptors import SPREAD_SCALE, mapped_ratio, resolve_shaping, step_sums
 from qd_core.scoring import descriptors_from_stats, measured_rollout
 
@@ -162,8 +162,6 @@ class ShapedTeamEnv(TeamEnv):
                  descriptors: tuple[DescriptorSpec, ...] = DEFAULT_DESCRIPTORS,
                  shaping: str = "auto"):
         super().__init__(scenario)
-        if shaping not in SHAPINGS:
-            raise ValueError(f"unknown shaping {shaping!r}; choose one of {SHAPINGS}")
         self.descriptors = tuple(descriptors)
         self.shaping = resolve_shaping(shaping, self.descriptors)
         self._sums = step_sums(self.descriptors, self.env, self.num_agents)
