@@ -5,7 +5,10 @@ prints its CPU time and a hash of every output bit, compared with the first set'
 default XLA's own defaults). The suite (tests/conftest.py) may use a flag set only if its
 hashes equal those of the defaults.
 
-    uv run python bench/compile_flags.py [--flags "--xla_... --xla_..."]...
+    uv run python bench/compile_flags.py [--flags="--xla_... --xla_..."]...
+
+(`--flags=` with the equals sign: a value that starts with "--" is otherwise read as an
+option.)
 """
 
 from __future__ import annotations

@@ -1,11 +1,13 @@
 """A run over descriptors the user chose, with their ranges and bins (a grid of 4 x 3
-cells), as a user runs it: evolve, resume, re-evaluate, report."""
+cells), as a user runs it: evolve, resume (exactly: its search has Iso+LineDD offspring
+only, so it also checks a run state without a replay buffer), re-evaluate, report."""
 
 from __future__ import annotations
 
 import json
 
 import jax.numpy as jnp
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -38,30 +40,58 @@ def chosen_run(tmp_path_factory):
     return out
 
 
-def test_the_run_records_its_descriptors_and_keeps_them_on_resume(chosen_run):
-    recorded = json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"]
-    assert recorded == [{"name": "movement_share", "low": 0.0, "high": 1.0, "bins": 4},
-                        {"name": "melee_depth", "low": -6.0, "high": 3.0, "bins": 3}]
-    from qd_core.repertoire import load_repertoire
-
-    rep = load_repertoire(chosen_run / "repertoire.safetensors")
-    assert rep.grid_shape == SHAPE and rep.fitness.shape == (12,)
+@pytest.fixture(scope="module")
+def resumed_run(chosen_run):
+    """The chosen run extended from 2 to 4 iterations by `--resume`, its teams placed where
+    they play at the end (placing them changes no iteration)."""
     changed = invoke("evolve", "--resume", chosen_run, "--descriptors",
                      "movement_share,ally_spread")
     assert changed.exit_code == 2
     assert "--descriptors cannot be changed on --resume" in " ".join(changed.output.split())
     more = invoke("evolve", "--resume", chosen_run, "--total-steps", 4 * 2 * 4 * 100,
-                  "--placement-envs", 8)  # placing the teams at the end changes no iteration
+                  "--placement-envs", 8)
     assert more.exit_code == 0, more.output
+    return chosen_run, more
+
+
+def test_the_run_records_its_descriptors_and_keeps_them_on_resume(resumed_run):
+    from qd_core.repertoire import load_repertoire
+
+    chosen_run, more = resumed_run
+    rep = load_repertoire(chosen_run / "repertoire.safetensors")
+    assert rep.grid_shape == SHAPE and rep.fitness.shape == (12,)
     assert "Placed where they play:" in more.output
     placed = pd.read_csv(chosen_run / "placement.csv")
     assert set(placed.columns) >= {"played_cell", "movement_share", "melee_depth"}
     assert placed["played_cell"].between(0, 11).all()  # the run's own 4 x 3 grid
-    assert json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"] == (
-        recorded)
+    assert json.loads((chosen_run / "config.json").read_text())["evolve"]["descriptors"] == [
+        {"name": "movement_share", "low": 0.0, "high": 1.0, "bins": 4},
+        {"name": "melee_depth", "low": -6.0, "high": 3.0, "bins": 3}]
 
 
-def test_reevaluation_and_report_speak_of_the_chosen_descriptors(chosen_run):
+def test_a_search_without_pg_offspring_resumes_exactly(resumed_run, tmp_path):
+    """Iso+LineDD offspring only (the `hour` preset's mix): no replay buffer in the run
+    state, and the run stopped after 2 iterations and extended to 4 ends like one of 4."""
+    from safetensors.numpy import load_file
+
+    resumed, _ = resumed_run
+    straight = tmp_path / "straight"
+    result = invoke("evolve", *TINY, "--descriptors", CHOSEN, "--total-steps", 4 * 2 * 4 * 100,
+                    "--placement-envs", 8, "--out", straight)
+    assert result.exit_code == 0, result.output
+    want, got = (load_file(str(d / "repertoire.safetensors")) for d in (straight, resumed))
+    assert want.keys() == got.keys()
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    strip = lambda d: [line.rsplit(",", 1)[0] for line in (d / "metrics.csv").read_text().splitlines()]
+    assert len(strip(resumed)) == 1 + 1 + 4 and strip(resumed) == strip(straight)
+    assert (resumed / "placement.csv").read_text() == (straight / "placement.csv").read_text()
+    state = load_file(str(resumed / "run_state.safetensors"))
+    assert state and not [k for k in state if "buffer" in k]
+
+
+def test_reevaluation_and_report_speak_of_the_chosen_descriptors(resumed_run):
+    chosen_run, _ = resumed_run
     result = invoke("reevaluate", chosen_run, "--all-cells", "--num-envs", "16")
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())

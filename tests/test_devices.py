@@ -88,15 +88,21 @@ def test_evolve_on_4_devices_ends_as_on_1(four_device_runs):
     for name in ("evolve_1", "evolve_4"):
         assert exits[name]["code"] == 0, exits[name]["output"]
     assert "on 4 cpu devices" in exits["evolve_4"]["output"]
-    one, four = (tensors(out / f"evolve_{n}" / "repertoire.safetensors") for n in (1, 4))
-    assert one.keys() == four.keys()
+    assert_same_search(*(out / f"evolve_{n}" for n in (1, 4)))
+
+
+def assert_same_search(one_device: Path, other: Path) -> None:
+    """The same cells hold elites of the same fitness, and scores and genotypes agree to
+    float32 rounding."""
+    one, other = (tensors(d / "repertoire.safetensors") for d in (one_device, other))
+    assert one.keys() == other.keys()
     filled = np.isfinite(one["fitness"])
     assert filled.sum() >= 5
-    np.testing.assert_array_equal(filled, np.isfinite(four["fitness"]))
-    np.testing.assert_allclose(one["fitness"][filled], four["fitness"][filled], atol=1e-5)
+    np.testing.assert_array_equal(filled, np.isfinite(other["fitness"]))
+    np.testing.assert_allclose(one["fitness"][filled], other["fitness"][filled], atol=1e-5)
     for name in one:
         if name != "fitness":
-            np.testing.assert_allclose(four[name][filled], one[name][filled], rtol=1e-4,
+            np.testing.assert_allclose(other[name][filled], one[name][filled], rtol=1e-4,
                                        atol=1e-6, err_msg=name)
 
 
@@ -143,11 +149,12 @@ def free_port() -> int:
 
 
 def test_two_processes_end_as_one_and_only_process_0_writes(four_device_runs, tmp_path):
-    """The reference is the same run on 2 devices of one process (`evolve_2` of the
-    four-device runs)."""
+    """Each process scores half of every batch on its one device: the run ends as on one
+    device of one process (`evolve_1` of the four-device runs), to float32 rounding as on 4
+    devices, for the same reason."""
     from helpers.multidevice_runs import EVOLVE, ITERATION
 
-    args = [sys.executable, "-m", "qd_cli.main", *EVOLVE, "--total-steps", str(2 * ITERATION)]
+    args = [sys.executable, "-m", "qd_cli.main", *EVOLVE, "--total-steps", str(4 * ITERATION)]
     coordinator = f"localhost:{free_port()}"
     procs = [subprocess.Popen(
         [*args, "--out", str(tmp_path / f"process_{i}"), "--coordinator", coordinator,
@@ -159,11 +166,7 @@ def test_two_processes_end_as_one_and_only_process_0_writes(four_device_runs, tm
         assert p.returncode == 0, output[-3000:]
     assert "on 2 cpu devices over 2 processes" in outputs[0]
     reference, exits = four_device_runs
-    assert exits["evolve_2"]["code"] == 0, exits["evolve_2"]["output"]
-    assert "on 2 cpu devices" in exits["evolve_2"]["output"]
+    assert exits["evolve_1"]["code"] == 0, exits["evolve_1"]["output"]
     # Each process was given its own --out: the second one's stays unwritten.
     assert not (tmp_path / "process_1").exists()
-    two = tensors(tmp_path / "process_0" / "repertoire.safetensors")
-    one = tensors(reference / "evolve_2" / "repertoire.safetensors")
-    for name in one:
-        np.testing.assert_array_equal(two[name], one[name], err_msg=name)
+    assert_same_search(reference / "evolve_1", tmp_path / "process_0")

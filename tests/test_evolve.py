@@ -449,22 +449,3 @@ def test_a_damaged_repertoire_is_a_clear_error(tmp_path):
     bad.write_bytes(b"\x00" * 64)
     with pytest.raises(RepertoireError, match="not a readable repertoire"):
         load_repertoire(tmp_path)
-
-
-def test_a_search_without_pg_offspring_resumes_exactly(tmp_path):
-    """Iso+LineDD offspring only (the `hour` preset's mix): no replay buffer in the run
-    state, and a run stopped after 2 iterations and extended to 4 ends like one of 4."""
-    ga_only = replace(CFG, rescore_every=0, confirm_envs=0,
-                      emitter=EmitterConfig(pg_offspring=0, ga_offspring=4))
-    four = replace(ga_only, total_steps=4 * 4 * 2 * 100)
-    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
-    straight.mkdir()
-    stopped.mkdir()
-    run_evolution(four, straight)
-    run_evolution(replace(four, total_steps=2 * 4 * 2 * 100), stopped)
-    assert run_evolution(four, stopped, resume=True)["iteration"] == 4
-    want, got = (load_file(str(d / "repertoire.safetensors")) for d in (straight, stopped))
-    for name in want:
-        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
-    state = load_file(str(stopped / "run_state.safetensors"))
-    assert not [k for k in state if "buffer" in k]

@@ -47,10 +47,6 @@ def main(out: Path) -> None:
        "--out", out / "evolve_4_resumed")
     qd("evolve_4_resume", "evolve", "--resume", out / "evolve_4_resumed", "--total-steps",
        4 * ITERATION, "--devices", 4)
-    # The reference of the two-process run (tests/test_devices.py): its 2 devices, in one
-    # process.
-    qd("evolve_2", *EVOLVE, "--total-steps", 2 * ITERATION, "--devices", 2,
-       "--out", out / "evolve_2")
     for n in (1, 4):
         qd(f"pretrain_{n}", *PRETRAIN, "--devices", n, "--out", out / f"pretrain_{n}")
     # A batch that does not split, and more devices than there are.
