@@ -1,5 +1,11 @@
 """Session-wide tiny configurations: JAX compilation dominates small tests, so every compiled
-function is built once per session and shared."""
+function is built once per session and shared.
+
+A program is shared only if it is the same program: a fixture that calls a jitted function
+directly, with inputs laid out otherwise than the product lays them out (`to_mesh`) or
+outside the product's ahead-of-time compiles (`compile_updates`, `compile_chunks`), lowers
+to another program, and the persistent cache compiles it again (25-45 s for a chunk of
+MAP-Elites iterations). Fixtures therefore make their states with the product's paths."""
 
 from __future__ import annotations
 
@@ -39,7 +45,6 @@ import pytest  # noqa: E402
 from qmix_rl.config import NetworkConfig, PretrainConfig  # noqa: E402
 from smax_runtime.env import TeamEnv  # noqa: E402
 from qmix_rl.networks import TeamNetworks  # noqa: E402
-from qmix_rl.train import make_pretrainer  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -102,15 +107,18 @@ def tiny_nets(team_env) -> TeamNetworks:
 
 
 @pytest.fixture(scope="session")
-def tiny_pretrainer(team_env, tiny_nets):
-    return make_pretrainer(tiny_config(), team_env, tiny_nets)
+def tiny_trained():
+    """A TrainState after a few updates, with a filled replay buffer. Made by the programs
+    `run_pretraining(tiny_config())` compiles, laid out as it lays out its inputs: the same
+    programs, so the persistent cache compiles them once for both."""
+    from qmix_rl.pretrain import pretraining_programs
+    from qmix_rl.train import compile_updates
+    from smax_runtime.devices import to_mesh
 
-
-@pytest.fixture(scope="session")
-def tiny_trained(tiny_pretrainer):
-    """A TrainState after a few updates, with a filled replay buffer."""
-    ts = tiny_pretrainer.init(jax.random.PRNGKey(0))
-    ts, _ = tiny_pretrainer.run_updates(ts, 4)
+    _, trainer = pretraining_programs(tiny_config())
+    key = jax.random.PRNGKey(0)
+    run_updates = compile_updates(trainer, jax.eval_shape(trainer.init, key))
+    ts, _ = run_updates(trainer.init(to_mesh(key, trainer.mesh)), 4)
     return ts
 
 

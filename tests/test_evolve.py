@@ -19,8 +19,9 @@ from conftest import TINY_NET
 from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import (QmixPGEmitter, episodes_to_segments, ga_variation,
                               head_bias_mutation, make_emitter)
-from qd_core.evolve import SCORED_ENVS, initial_population, make_evolution, stack_genotypes
-from smax_runtime.devices import make_mesh
+from qd_core.evolve import (SCORED_ENVS, compile_chunks, initial_population, make_evolution,
+                            stack_genotypes)
+from smax_runtime.devices import make_mesh, to_mesh
 from qd_core.grid import GRID_SHAPE, cell_index
 from qd_core.repertoire import load_repertoire
 from qd_core.run import run_evolution
@@ -69,7 +70,9 @@ def evolution():
 def started(evolution, tiny_nets):
     seed = tiny_nets.init(jax.random.PRNGKey(42))
     population = initial_population(tiny_nets, CFG.random_init, [seed], jax.random.PRNGKey(1))
-    k_init = jax.random.PRNGKey(0)
+    # Laid out as run_evolution lays them out (replicated over the mesh), so that this `init`
+    # and the run's are one program, compiled once.
+    population, k_init = to_mesh((population, jax.random.PRNGKey(0)), evolution.mesh)
     return seed, population, k_init, evolution.init(population, k_init)
 
 
@@ -220,8 +223,12 @@ def test_head_offspring_differ_from_an_elite_only_in_the_q_head_biases(tiny_nets
 
 def test_iterations_are_deterministic_and_only_improve_cells(started, evolution):
     _, _, _, (repertoire, emitter_state, _) = started
-    runs = [evolution.run_iterations(copy(repertoire), copy(emitter_state),
-                                     jax.random.PRNGKey(7), 2, 0) for _ in range(2)]
+    # The chunk program as run_evolution compiles it (the run's then reuses it).
+    run_chunk = compile_chunks(evolution, repertoire, emitter_state, jax.random.PRNGKey(7))
+    # A copy of the state for each run: the chunk donates its inputs.
+    state = lambda key: to_mesh((repertoire, emitter_state, jax.random.PRNGKey(key)),
+                                evolution.mesh)
+    runs = [run_chunk(*state(7), 2, 0) for _ in range(2)]
     (a, _, ka, ma), (b, _, kb, mb) = runs
     for x, y in zip(jax.tree.leaves((a, ka, ma)), jax.tree.leaves((b, kb, mb))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -230,8 +237,7 @@ def test_iterations_are_deterministic_and_only_improve_cells(started, evolution)
     assert np.asarray(ma["coverage"]).shape == (CFG.chunk_iterations,)
     assert float(ma["coverage"][1]) == np.isfinite(after).mean() * 100
     # A different key gives a different search.
-    c, *_ = evolution.run_iterations(copy(repertoire), copy(emitter_state),
-                                     jax.random.PRNGKey(8), 2, 0)
+    c, *_ = run_chunk(*state(8), 2, 0)
     assert not all(np.array_equal(np.asarray(x), np.asarray(y))
                    for x, y in zip(jax.tree.leaves(a.genotypes), jax.tree.leaves(c.genotypes)))
 

@@ -288,8 +288,8 @@ def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
 
 
 def test_runs_that_differ_only_in_targets_or_seed_share_their_programs():
-    """A growth run's rounds and a pipeline's stages train again with other targets and
-    seeds: they build (and compile) the programs once per process. Another count of seeds
+    """A growth run's rounds and a pipeline's stages train again with other targets, seeds
+    and start files: they build (and compile) the programs once per process. Another count of seeds
     or another training size is another program."""
     from dataclasses import replace
 
@@ -298,7 +298,7 @@ def test_runs_that_differ_only_in_targets_or_seed_share_their_programs():
 
     cfg = SeedsConfig(targets=(0.2, 0.6), spread_targets=(0.3, 0.5), train=tiny_config())
     other = replace(cfg, targets=(0.9, 0.1), spread_targets=(0.8, 0.2),
-                    train=replace(cfg.train, seed=5))
+                    train=replace(cfg.train, seed=5), init_policy="elsewhere/policy.safetensors")
     programs = _seed_programs(_program_config(cfg))
     assert _seed_programs(_program_config(other)) is programs
     assert _seed_programs(_program_config(replace(cfg, targets=(0.2,), spread_targets=(0.3,)))

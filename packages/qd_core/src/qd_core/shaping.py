@@ -298,10 +298,12 @@ def compile_seed_updates(trainer: SeedTrainer, template: TrainState) -> Callable
 
 def _program_config(cfg: SeedsConfig) -> SeedsConfig:
     """`cfg` with what `run_seeds`' programs take as arguments, not constants, set to fixed
-    values: the targets (their count stays), the seed and the test schedule."""
+    values: the targets (their count stays), the seed and the test schedule; and without the
+    start team's file, which the programs never see (its sizes are in `train.network`)."""
     k = len(cfg.targets)
-    return replace(cfg, targets=(0.0,) * k, spread_targets=(0.0,) * k if cfg.spread_targets
-                   else (), train=replace(cfg.train, seed=0, test_every=1.0))
+    return replace(cfg, init_policy="", targets=(0.0,) * k,
+                   spread_targets=(0.0,) * k if cfg.spread_targets else (),
+                   train=replace(cfg.train, seed=0, test_every=1.0))
 
 
 @lru_cache(maxsize=2)
