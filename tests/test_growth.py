@@ -440,13 +440,14 @@ def test_grow_refuses_bad_input_before_it_writes(tmp_path):
 
 
 def test_grows_shaping_weights_reach_its_seeds():
-    from qd_cli.grow_cmd import _new_config
+    import typer
 
-    params = dict(init_policy=["builtin:2s3z"], iterations=60, descriptors="movement_share,"
-                  "ally_spread", seed_steps="1e6", shaping="auto", weight=0.2,
-                  spread_weight=0.4, rounds=2, budget_minutes=0, seeds_per_round=4,
-                  path_snapshots=4, consolidate_from=0.0, aim_high="", placement_envs=128,
-                  strong_win_rate=0.8, reach=1.5, max_attempts=2, seed=0)
+    from qd_cli.grow_cmd import _new_config
+    from qd_cli.main import app
+
+    # The command's own defaults, but the two weights.
+    params = {p.name: p.default for p in typer.main.get_command(app).commands["grow"].params}
+    params.update(init_policy=["builtin:2s3z"], weight=0.2, spread_weight=0.4)
     cfg = _new_config(params)
     assert (cfg.seeds.weight, cfg.seeds.spread_weight) == (0.2, 0.4)
     assert GrowthConfig.from_dict(cfg.to_dict()) == cfg  # recorded for --resume

@@ -384,7 +384,9 @@ class GrowthConfig:
         self.seeds.train.validate()
         check_descriptors(self.evolve.descriptors)
         if not self.seeds.weight > 0 or not self.seeds.spread_weight > 0:
-            raise ValueError("the shaping weights must be positive")
+            raise ValueError(f"the shaping weights must be positive (every seed is shaped on "
+                             f"both descriptors), got weight {self.seeds.weight} and "
+                             f"spread_weight {self.seeds.spread_weight}")
         resolve_shaping(self.seeds.shaping, self.evolve.descriptors)
 
     def evolve_config(self, round_index: int, max_steps: int) -> EvolveConfig:
