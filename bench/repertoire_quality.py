@@ -93,6 +93,8 @@ def main() -> None:
     ap.add_argument("--grow", action="store_true", help="measure qd grow (see the docstring)")
     ap.add_argument("--seeds-per-round", type=int, default=GrowthConfig().seeds_per_round)
     ap.add_argument("--seed-steps", type=float, default=GrowthConfig().seeds.train.total_steps)
+    ap.add_argument("--seed-learning-rate", type=float,
+                    default=GrowthConfig().seeds.train.learning_rate)
     ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
     ap.add_argument("--consolidate-from", type=float, default=GrowthConfig().consolidate_from)
     ap.add_argument("--compare", action="store_true",
@@ -196,7 +198,8 @@ def compare(args) -> None:
                   "the demo's search from the bundled seeds": demo_options(),
                   "growth from builtin:2s3z": [
                       "--grow", "--seeds-per-round", str(args.seeds_per_round), "--seed-steps",
-                      str(args.seed_steps), "--iterations", str(args.iterations),
+                      str(args.seed_steps), "--seed-learning-rate", str(args.seed_learning_rate),
+                      "--iterations", str(args.iterations),
                       "--consolidate-from", str(args.consolidate_from)]}
     results = {}
     for name, options in approaches.items():
@@ -224,10 +227,12 @@ def measure_growth(args) -> None:
     cfg = GrowthConfig(init_policies=tuple(args.seed_policy or ["builtin:2s3z"]), rounds=10**6,
                        budget_minutes=args.budget_s / 60, seed=args.seed).with_options(
         seeds_per_round=args.seeds_per_round, evolve_iterations=args.iterations,
-        consolidate_from=args.consolidate_from, seed_steps=int(args.seed_steps))
+        consolidate_from=args.consolidate_from, seed_steps=int(args.seed_steps),
+        seed_learning_rate=args.seed_learning_rate)
     out = tempfile.mkdtemp(prefix="bench-grow-")
     print(f"qd grow from {list(cfg.init_policies)}: {cfg.seeds_per_round} seeds x "
-          f"{cfg.seeds.train.total_steps:,} steps and {cfg.evolve_iterations} iterations per "
+          f"{cfg.seeds.train.total_steps:,} steps at learning rate "
+          f"{cfg.seeds.train.learning_rate:g} and {cfg.evolve_iterations} iterations per "
           f"round, budget {args.budget_s:.0f} s, re-evaluation on {args.reeval_envs} envs; "
           f"files in {out}", flush=True)
     summary = run_growth(cfg, out, on_progress=lambda p: print(

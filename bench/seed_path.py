@@ -4,6 +4,7 @@ What `qd grow --path-snapshots` keeps comes from this (docs/findings.md, "What a
 passes on its way").
 
     uv run python bench/seed_path.py [--steps 1e6] [--points 10] [--envs 128]
+        [--learning-rate LR] [--gradient-steps G] [--num-envs N]
 
 Four seeds from `builtin:2s3z` with growth's shaping recipe (`growth_seed_defaults`), aimed
 two cells away with growth's reach of 1.5: at (0.54, 0.48), (0.24, 0.78), (0.24, 0.18) and
@@ -35,11 +36,17 @@ def main() -> None:
     ap.add_argument("--steps", type=float, default=growth_seed_defaults().train.total_steps)
     ap.add_argument("--points", type=int, default=10)
     ap.add_argument("--envs", type=int, default=128)
+    recipe = growth_seed_defaults().train
+    ap.add_argument("--learning-rate", type=float, default=recipe.learning_rate)
+    ap.add_argument("--gradient-steps", type=int, default=recipe.gradient_steps)
+    ap.add_argument("--num-envs", type=int, default=recipe.num_envs, help="training envs")
     a = ap.parse_args()
     base = load_policy_checkpoint("builtin:2s3z")
     cfg = replace(growth_seed_defaults(), targets=tuple(x for x, _ in AIMS),
                   spread_targets=tuple(y for _, y in AIMS))
     cfg = replace(cfg, train=replace(cfg.train, total_steps=int(a.steps),
+                                     learning_rate=a.learning_rate,
+                                     gradient_steps=a.gradient_steps, num_envs=a.num_envs,
                                      scenario=base.spec.scenario,
                                      network=base.network).resolved())
     nets = TeamNetworks(TeamEnv(cfg.train.scenario).spec, cfg.train.network,

@@ -32,6 +32,10 @@ class GrowOptions:
         help="Target cells (one shaped seed each) per round.")]
     seed_steps = Annotated[str, typer.Option(
         help="Shaping env steps per seed.")]
+    seed_learning_rate = Annotated[float, typer.Option(
+        help=("Learning rate of the seeds' QMIX training: twice qd seeds' default, at which "
+              "a seed moves about as far in 5e5 steps as in 1e6 at qd seeds' rate "
+              "(docs/findings.md)."))]
     iterations = Annotated[int, typer.Option(
         help="MAP-Elites iterations per round.")]
     path_snapshots = Annotated[int, typer.Option(
@@ -80,6 +84,7 @@ def grow(
     budget_minutes: GrowOptions.budget_minutes = _D.budget_minutes,
     seeds_per_round: GrowOptions.seeds_per_round = _D.seeds_per_round,
     seed_steps: GrowOptions.seed_steps = format_count(_D.seeds.train.total_steps),
+    seed_learning_rate: GrowOptions.seed_learning_rate = _D.seeds.train.learning_rate,
     iterations: GrowOptions.iterations = _D.evolve_iterations,
     path_snapshots: GrowOptions.path_snapshots = _D.path_snapshots,
     consolidate_from: GrowOptions.consolidate_from = _D.consolidate_from,
@@ -140,6 +145,7 @@ def _new_config(o: dict) -> GrowthConfig:
             init_policies=tuple(o["init_policy"]), evolve_iterations=o["iterations"],
             evolve=replace(_D.evolve, descriptors=parse_descriptors(o["descriptors"])),
             seed_steps=parse_count(o["seed_steps"], "--seed-steps"), shaping=o["shaping"],
+            seed_learning_rate=o["seed_learning_rate"],
             weight=o["weight"], spread_weight=o["spread_weight"],
             **{k: o[k] for k in ("rounds", "budget_minutes", "seeds_per_round",
                                  "path_snapshots", "consolidate_from", "aim_high",

@@ -306,9 +306,12 @@ class EvolveConfig:
 # --- growth (qd_core.growth) ---------------------------------------------------------------
 
 def growth_seed_defaults() -> SeedsConfig:
-    """The shaping of a growth seed: `qd seeds`' recipe at 1e6 steps per seed, with the
-    spread term on (growth aims at cells, so at both descriptors)."""
-    return SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=1_000_000))
+    """The shaping of a growth seed: `qd seeds`' recipe with twice its learning rate for a
+    third of its steps, with the spread term on (growth aims at cells, so at both
+    descriptors). At 6e-4 a seed passes through about as many strong cells in 5e5 steps as
+    at 3e-4 in 1e6; at 1.2e-3 fewer (docs/findings.md, "A growth seed's learning rate")."""
+    return SeedsConfig(train=replace(seed_pretrain_defaults(), total_steps=500_000,
+                                     learning_rate=6e-4))
 
 
 def growth_evolve_defaults() -> EvolveConfig:
@@ -397,14 +400,17 @@ class GrowthConfig:
 
     def with_options(self, seed_steps: int | None = None, shaping: str | None = None,
                      weight: float | None = None, spread_weight: float | None = None,
+                     seed_learning_rate: float | None = None,
                      **changes) -> "GrowthConfig":
-        """This config with fields replaced, `seed_steps` as the shaping length, `shaping`
-        as the seeds' shaping and `weight` / `spread_weight` as the weights of its terms on
-        the first and the second descriptor."""
+        """This config with fields replaced, `seed_steps` and `seed_learning_rate` as the
+        shaping's length and learning rate, `shaping` as the seeds' shaping and `weight` /
+        `spread_weight` as the weights of its terms on the first and the second descriptor."""
         cfg = replace(self, **changes)
-        if seed_steps is not None:
-            cfg = replace(cfg, seeds=replace(cfg.seeds, train=replace(cfg.seeds.train,
-                                                                      total_steps=seed_steps)))
+        train = {k: v for k, v in dict(total_steps=seed_steps,
+                                       learning_rate=seed_learning_rate).items()
+                 if v is not None}
+        if train:
+            cfg = replace(cfg, seeds=replace(cfg.seeds, train=replace(cfg.seeds.train, **train)))
         seeds = {k: v for k, v in dict(shaping=shaping, weight=weight,
                                        spread_weight=spread_weight).items() if v is not None}
         return replace(cfg, seeds=replace(cfg.seeds, **seeds)) if seeds else cfg
