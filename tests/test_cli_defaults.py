@@ -49,7 +49,8 @@ CASES = {
              "iterations": GrowthConfig().evolve_iterations, "reach": GrowthConfig().reach,
              "placement_envs": GrowthConfig().placement_envs,
              "weight": GrowthConfig().seeds.weight,
-             "spread_weight": GrowthConfig().seeds.spread_weight},
+             "spread_weight": GrowthConfig().seeds.spread_weight,
+             "seed_learning_rate": GrowthConfig().seeds.train.learning_rate},
     "league": {"num_envs": LeagueConfig().num_envs, "seed": LeagueConfig().seed,
                "pair_batch": LeagueConfig().pair_batch},
 }

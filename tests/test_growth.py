@@ -3,6 +3,8 @@ interrupted in two stages and resumed to the same files, and unshaped placement.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax
 import numpy as np
 import pandas as pd
@@ -439,17 +441,23 @@ def test_grow_refuses_bad_input_before_it_writes(tmp_path):
     assert result.exit_code == 2 and "not a growth run directory" in result.output
 
 
-def test_grows_shaping_weights_reach_its_seeds():
+def test_grows_shaping_options_reach_its_seeds():
     import typer
 
     from qd_cli.grow_cmd import _new_config
     from qd_cli.main import app
 
-    # The command's own defaults, but the two weights.
+    # The command's own defaults, but the two weights and the seeds' learning rate.
     params = {p.name: p.default for p in typer.main.get_command(app).commands["grow"].params}
-    params.update(init_policy=["builtin:2s3z"], weight=0.2, spread_weight=0.4)
+    params.update(init_policy=["builtin:2s3z"], weight=0.2, spread_weight=0.4,
+                  seed_learning_rate=1e-3, seed_steps="2e5")
     cfg = _new_config(params)
     assert (cfg.seeds.weight, cfg.seeds.spread_weight) == (0.2, 0.4)
+    assert (cfg.seeds.train.learning_rate, cfg.seeds.train.total_steps) == (1e-3, 200_000)
+    # The rest of the seeds' recipe stays growth's.
+    assert replace(cfg.seeds.train, learning_rate=GrowthConfig().seeds.train.learning_rate,
+                   total_steps=GrowthConfig().seeds.train.total_steps
+                   ) == GrowthConfig().seeds.train
     assert GrowthConfig.from_dict(cfg.to_dict()) == cfg  # recorded for --resume
 
 
