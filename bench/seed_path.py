@@ -8,8 +8,10 @@ passes on its way").
 
 Four seeds from `builtin:2s3z` with growth's shaping recipe (`growth_seed_defaults`), aimed
 two cells away with growth's reach of 1.5: at (0.54, 0.48), (0.24, 0.78), (0.24, 0.18) and
-(0.54, 0.18). Prints one line per seed and point, then the strong cells (win rate at least
-`STRONG_WIN_RATE`) at the end and over the whole path.
+(0.54, 0.18). `--learning-rate`, `--gradient-steps` and `--num-envs` change that recipe's
+training (docs/findings.md, "A growth seed's learning rate"). Prints one line per seed and
+point, then the strong cells (win rate at least `STRONG_WIN_RATE`) at the end and over the
+whole path.
 """
 
 from __future__ import annotations
