@@ -30,8 +30,8 @@ its seeds, offspring mix, scoring and confirming envs) and growth from builtin:2
 `--grow` measures `qd grow` from the seed policies instead (its defaults, or
 `--seeds-per-round`, `--seed-steps`, `--iterations`, `--consolidate-from`), with `--budget-s` as its budget, and
 prints the same counts for the repertoire the run would have left had it stopped after each
-round it finished (`qd_core.growth.round_repertoire`), at the run time that round ended
-(re-evaluated after the run, not charged):
+round it finished (`qd_core.growth.round_repertoire`; `--reeval-every K`: every K-th round
+and the last), at the run time that round ended (re-evaluated after the run, not charged):
 
     uv run python bench/repertoire_quality.py --grow --budget-s 5400
 """
@@ -96,6 +96,8 @@ def main() -> None:
     ap.add_argument("--seed-learning-rate", type=float,
                     default=GrowthConfig().seeds.train.learning_rate)
     ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
+    ap.add_argument("--reeval-every", type=int, default=1,
+                    help="with --grow: re-evaluate every K-th round's repertoire (and the last)")
     ap.add_argument("--consolidate-from", type=float, default=GrowthConfig().consolidate_from)
     ap.add_argument("--compare", action="store_true",
                     help="the thesis' MAP-Elites, the demo's search and growth at one budget")
@@ -241,6 +243,8 @@ def measure_growth(args) -> None:
     thresholds, reeval = TagThresholds(), ReevaluationConfig(num_envs=args.reeval_envs)
     print("elapsed_s,round,coverage,qd_score,strong_cells,columns,rows,tag_sets", flush=True)
     for r in range(summary["rounds"]):
+        if (r + 1) % args.reeval_every and r != summary["rounds"] - 1:
+            continue
         # What the run would have left had it stopped after round r.
         rep = round_repertoire(out, r)
         cells = [int(c) for c in rep.cells()]

@@ -51,7 +51,17 @@ def test_neighbours_stay_inside_the_grid_and_mark_diagonals():
     assert len(neighbours(55)) == 8 and sum(d for _, d in neighbours(55)) == 4
 
 
-def test_targets_are_cells_next_to_strong_ones_with_the_strongest_start():
+def test_a_cells_gap_is_the_distance_to_its_nearest_point():
+    from qd_core.growth import cell_gap
+
+    assert cell_gap((0.25, 0.45), 42) == 0.0  # inside
+    assert cell_gap((0.25, 0.45), 52) == pytest.approx(0.05)  # one row up
+    assert cell_gap((0.28, 0.40), 31) == pytest.approx(0.08)  # on the row's edge
+    assert cell_gap((0.28, 0.40), 51) == pytest.approx(np.hypot(0.08, 0.1))  # diagonal
+    assert cell_gap((0.5, 0.5), 3, grid_shape=(4, 2)) == pytest.approx(0.25)  # 4 x 2 grid
+
+
+def test_targets_are_cells_next_to_strong_ones_with_the_nearest_start():
     placed = [
         team(0, 42, 0.95),                 # strong
         team(1, 43, 0.85),                 # strong, next to 42
@@ -68,12 +78,14 @@ def test_targets_are_cells_next_to_strong_ones_with_the_strongest_start():
     assert set(cells) == expected and len(cells) == len(expected)
     by_cell = {t.cell: t for t in targets}
     assert by_cell[44].start.team == 1  # its only strong neighbour
-    assert by_cell[32].start.team == 0  # next to both: the stronger start
-    assert by_cell[33].start.team == 0
-    # Along one axis before diagonals, then the stronger start, then the cell index.
+    # Next to both: the start that plays nearer (along an axis, not diagonally).
+    assert by_cell[32].start.team == 0
+    assert by_cell[33].start.team == 1
+    # Nearest first (every team plays at its cell's centre, so the cells along an axis
+    # before the diagonal ones), then the stronger start, then the cell index.
     axis = [c for c in cells if not dict(neighbours(by_cell[c].start.played_cell))[c]]
     assert cells[:len(axis)] == axis
-    assert cells[:2] == [32, 41]  # from the 95 % team, in cell order
+    assert cells == [32, 41, 52, 33, 44, 53, 31, 51, 34, 54]
     # reach 1 aims at the cell centre itself.
     assert list(by_cell[44].goal) == pytest.approx(
         np.asarray(grid_centroids())[44].tolist())
@@ -84,9 +96,10 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     attempts = {32: 2, 41: 1}
     targets = choose_targets(placed, attempts, count=8, strong_win_rate=0.8, max_attempts=2,
                              reach=3.0)
-    # 32 was tried twice already; untried cells first (along an axis, then diagonal), then
-    # the one tried once.
-    assert [t.cell for t in targets] == [43, 52, 31, 33, 51, 53, 41]
+    # 32 was tried twice already; nearest first (the team plays at the edge of rows 3 and
+    # 4, near columns 2 and 3): 33 and 43 are 0.02 away, 31 0.08, 52 0.1, 53 0.102, 51
+    # 0.128; 41 is 0.08 away, but tried once, it counts one cell (0.1) further.
+    assert [t.cell for t in targets] == [33, 43, 31, 52, 53, 51, 41]
     by_cell = {t.cell: t for t in targets}
     assert by_cell[41].attempt == 2 and by_cell[43].attempt == 1
     centre = np.asarray(grid_centroids())[43]
@@ -107,16 +120,17 @@ def test_aiming_high_on_a_descriptor_takes_the_cells_furthest_along_it_first():
     rows = [t.cell for t in choose_targets(placed, {}, 20, 0.8, 2, reach=1.0, aim_high=1)]
     cols = [t.cell for t in choose_targets(placed, {}, 20, 0.8, 2, reach=1.0, aim_high=0)]
     assert sorted(rows) == sorted(cols) == sorted(plain)  # the same cells, in another order
-    # Row 5 first: 52 is along an axis from its best start (42, the stronger), 51, 53 and 54
-    # diagonal, 51 and 53 from the stronger start.
-    assert rows[:4] == [52, 51, 53, 54]
+    # Row 5 first: 52 and 53 along an axis from their nearest starts (42 the stronger),
+    # then 51 and 54, diagonal.
+    assert rows[:4] == [52, 53, 51, 54]
     assert [c // 10 for c in rows] == sorted((c // 10 for c in rows), reverse=True)
     assert cols[:3] == [44, 34, 54] and [c % 10 for c in cols] == sorted(
         (c % 10 for c in cols), reverse=True)
-    # Fewer attempts still come first: a high cell tried once waits for the untried ones.
+    # Within a row, a cell tried once counts one cell further: it waits for the untried
+    # ones as near.
     retried = [t.cell for t in choose_targets(placed, {52: 1, 53: 1}, 20, 0.8, 2, 1.0,
                                               aim_high=1)]
-    assert retried[:2] == [51, 54] and retried[-2:] == [52, 53]
+    assert retried[:4] == [51, 54, 52, 53]
 
 
 def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_targets():

@@ -347,8 +347,8 @@ class GrowthConfig:
     # ones.
     consolidate_from: float = 0.0
     # A descriptor of the run's grid, or "": candidate cells higher on it are aimed at first
-    # (after fewer attempts), so that growth heads for a style, such as a melee flank, rather
-    # than around the whole frontier (qd_core.growth.choose_targets).
+    # (the nearest first within one bin), so that growth heads for a style, such as a melee
+    # flank, rather than around the whole frontier (qd_core.growth.choose_targets).
     aim_high: str = ""
     placement_envs: int = 128
     strong_win_rate: float = STRONG_WIN_RATE

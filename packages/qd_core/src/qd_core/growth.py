@@ -7,9 +7,9 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
    rate, eq 3.2 fitness and descriptors on those battles put it in the cell where it
    plays, the stronger of two in one cell kept (`placement.csv`);
 2. **target**: every cell next to a strong one (8-neighbourhood) that holds no strong team
-   is a candidate, its start team the strongest strong neighbour; the round takes up to
-   `seeds_per_round` of them, cells tried fewer times first, then cells next along one
-   axis before diagonal ones, then the stronger start team (`targets.csv`). A cell is
+   is a candidate, its start team the strong neighbour that plays nearest to it; the round
+   takes up to `seeds_per_round` of them, nearest first (`cell_gap`, each earlier attempt
+   counting as one cell further), then the stronger start team (`targets.csv`). A cell is
    tried at most `max_attempts` times. While no team is strong, the strongest teams are
    trained in their own cells instead;
 3. **shape**: one seed per target is trained from its start team toward the target cell's
@@ -112,6 +112,17 @@ def neighbours(cell: int, grid_shape: GridShape = GRID_SHAPE) -> list[tuple[int,
     return out
 
 
+def cell_gap(descriptor: Sequence[float], cell: int,
+             grid_shape: GridShape = GRID_SHAPE) -> float:
+    """How far a team that plays at `descriptor` is from `cell`: the distance to the nearest
+    point of the cell's box in descriptor space (0 inside it)."""
+    cols, rows = grid_shape
+    r, c = divmod(cell, cols)
+    lows, highs = np.array([c / cols, r / rows]), np.array([(c + 1) / cols, (r + 1) / rows])
+    point = np.asarray(descriptor, dtype=float)
+    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lows - point, point - highs))))
+
+
 def _strength(team: PlacedTeam) -> tuple:
     """Sorts the stronger team first: the higher win rate, then fitness."""
     return (-team.win_rate, -team.fitness)
@@ -137,7 +148,7 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     Where no team is strong, the `count` strongest teams are aimed at their own cells.
 
     With `aim_high` (0: the first descriptor, the grid's columns; 1: the second, its rows),
-    cells further along that descriptor come first among those tried as often."""
+    cells further along that descriptor come first, and the nearest first within one bin."""
     view = played_view(placed)
     strong = {c: t for c, t in view.items() if t.win_rate >= strong_win_rate}
     open_cells = {c for c in range(grid_shape[0] * grid_shape[1])
@@ -151,21 +162,30 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
                       key=lambda kv: _rank(kv[1]))
         for cell, team in weak[:count]:
             own.setdefault(cell, team)
-    # cell -> (diagonal from its best start, start); the best start is the strongest.
-    options: dict[int, tuple[bool, PlacedTeam]] = {}
+    # cell -> (gap, start): the best start is the strong neighbour that plays nearest to
+    # the cell, the stronger of two as near.
+    options: dict[int, tuple[float, PlacedTeam]] = {}
     for cell, team in strong.items():
-        for n, diagonal in neighbours(cell, grid_shape):
+        for n, _ in neighbours(cell, grid_shape):
             if n not in open_cells or n in own:
                 continue
-            if n not in options or _rank(team) < _rank(options[n][1]):
-                options[n] = (diagonal, team)
-    cols = grid_shape[0]
+            option = (round(cell_gap(team.descriptor, n, grid_shape), 6), team)
+            if n not in options or (option[0], *_rank(team)) < (options[n][0],
+                                                                 *_rank(options[n][1])):
+                options[n] = option
+    cols, rows = grid_shape
     # 0 for every cell without aim_high, else minus the cell's bin on that descriptor.
     height = (lambda c: 0) if aim_high is None else (
         lambda c: -(c % cols if aim_high == 0 else c // cols))
+    # Nearest first: a seed moves a cell or two, so the cells its start team nearly plays in
+    # are the likeliest to be reached; each earlier attempt counts as one cell further, so
+    # that a cell missed waits for the untried ones about as near.
+    step = min(1.0 / cols, 1.0 / rows)
     by_neighbour = [(cell, start, AIM_NEIGHBOUR) for cell, (_, start) in sorted(
-        options.items(), key=lambda kv: (attempts.get(kv[0], 0), height(kv[0]), kv[1][0],
-                                         *_strength(kv[1][1]), kv[0]))]
+        options.items(), key=lambda kv: (
+            # rounded, so that cells as near but for float rounding go by strength
+            height(kv[0]), round(kv[1][0] + step * attempts.get(kv[0], 0), 6),
+            *_strength(kv[1][1]), kv[0]))]
     by_own = [(cell, start, AIM_OWN_CELL) for cell, start in sorted(
         own.items(), key=lambda kv: (attempts.get(kv[0], 0), height(kv[0]),
                                      *_strength(kv[1]), kv[0]))]
