@@ -45,3 +45,42 @@ def test_nothing_loads_or_writes_pickles():
             if re.search(r"\b(import (c?pickle|dill|joblib)|(c?pickle|dill|joblib)\.(load|dump)"
                          r"|allow_pickle\s*=\s*True)", line)]
     assert not uses, uses
+
+
+def _slug(heading: str) -> str:
+    """The anchor a Markdown renderer such as GitHub's gives a heading: lower case, the
+    punctuation dropped, spaces as hyphens."""
+    return re.sub(r"[^a-z0-9 _-]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def _anchors(page: Path) -> set[str]:
+    seen: dict[str, int] = {}
+    anchors = set()
+    in_code = False
+    for line in page.read_text().splitlines():
+        if line.startswith("```"):
+            in_code = not in_code
+        match = None if in_code else re.match(r"#+ (.*)", line)
+        if match:
+            slug = _slug(match.group(1))
+            anchors.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+            seen[slug] = seen.get(slug, 0) + 1
+    return anchors
+
+
+def test_links_between_the_docs_reach_their_pages_and_sections():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken, checked = [], 0
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            if "://" in target or target.startswith("mailto:"):
+                continue
+            path, _, anchor = target.partition("#")
+            linked = page if not path else (page.parent / path)
+            checked += 1
+            if not linked.exists():
+                broken.append(f"{page.name}: {target} (no such file)")
+            elif anchor and linked.suffix == ".md" and anchor not in _anchors(linked):
+                broken.append(f"{page.name}: {target} (no such section)")
+    assert checked > 30
+    assert not broken, "broken links:\n" + "\n".join(broken)
