@@ -289,8 +289,8 @@ def test_spread_shaping_moves_the_ally_spread_toward_each_target(team_env):
 
 def test_runs_that_differ_only_in_targets_or_seed_share_their_programs():
     """A growth run's rounds and a pipeline's stages train again with other targets, seeds
-    and start files: they build (and compile) the programs once per process. Another count of seeds
-    or another training size is another program."""
+    and start files: they build (and compile) the programs once per process. Another count
+    of seeds or another training size is another program."""
     from dataclasses import replace
 
     from qd_core.shaping import _program_config, _seed_programs

@@ -163,16 +163,15 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
         for cell, team in weak[:count]:
             own.setdefault(cell, team)
     # cell -> (gap, start): the best start is the strong neighbour that plays nearest to
-    # the cell, the stronger of two as near.
+    # the cell, the stronger of two as near. Gaps are rounded, so that cells as near but for
+    # float rounding go by strength.
     options: dict[int, tuple[float, PlacedTeam]] = {}
     for cell, team in strong.items():
         for n, _ in neighbours(cell, grid_shape):
-            if n not in open_cells or n in own:
-                continue
-            option = (round(cell_gap(team.descriptor, n, grid_shape), 6), team)
-            if n not in options or (option[0], *_rank(team)) < (options[n][0],
-                                                                 *_rank(options[n][1])):
-                options[n] = option
+            if n in open_cells and n not in own:
+                option = (round(cell_gap(team.descriptor, n, grid_shape), 6), team)
+                options[n] = min(options.get(n, option), option,
+                                 key=lambda o: (o[0], *_rank(o[1])))
     cols, rows = grid_shape
     # 0 for every cell without aim_high, else minus the cell's bin on that descriptor.
     height = (lambda c: 0) if aim_high is None else (
@@ -183,7 +182,6 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     step = min(1.0 / cols, 1.0 / rows)
     by_neighbour = [(cell, start, AIM_NEIGHBOUR) for cell, (_, start) in sorted(
         options.items(), key=lambda kv: (
-            # rounded, so that cells as near but for float rounding go by strength
             height(kv[0]), round(kv[1][0] + step * attempts.get(kv[0], 0), 6),
             *_strength(kv[1][1]), kv[0]))]
     by_own = [(cell, start, AIM_OWN_CELL) for cell, start in sorted(
