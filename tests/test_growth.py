@@ -105,6 +105,10 @@ def test_targets_overshoot_with_reach_and_skip_cells_tried_enough():
     centre = np.asarray(grid_centroids())[43]
     assert by_cell[43].goal == pytest.approx((0.28 + 3 * (centre[0] - 0.28),
                                               0.40 + 3 * (centre[1] - 0.40)))
+    # A cell's second attempt aims twice as far.
+    centre = np.asarray(grid_centroids())[41]
+    assert by_cell[41].goal == pytest.approx((max(0.0, 0.28 + 6 * (centre[0] - 0.28)),
+                                              0.40 + 6 * (centre[1] - 0.40)))
     # Clipped to the descriptor range.
     edge = choose_targets([team(0, 99, 0.9)], {}, 8, 0.8, 2, reach=3.0)
     assert all(0 <= g <= 1 for t in edge for g in t.goal)

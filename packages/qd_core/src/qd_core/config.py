@@ -336,7 +336,9 @@ class GrowthConfig:
     budget_minutes: float = 0.0
     seeds_per_round: int = 4
     evolve_iterations: int = 60  # MAP-Elites iterations per round
-    reach: float = 1.5
+    # A shaping target lies start + reach x k x (centre - start) on a cell's k-th attempt:
+    # seeds fall short of their goals (docs/findings.md, "Growth: aiming further").
+    reach: float = 3.0
     max_attempts: int = 2
     # Teams kept along each seed's training (qd_core.shaping.run_seeds): a seed passes
     # through cells on its way to its target, and the strong teams it passed count too.

@@ -15,9 +15,10 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
 3. **shape**: one seed per target is trained from its start team toward the target cell's
    centre, with qd_core.shaping's bonus on both descriptors. Winning pulls a team back
    toward how it played, so the shaping target overshoots the cell: start + `reach` x
-   (centre - start), clipped to [0, 1]. All seeds train in one program (`seeds/`), and
-   each is also kept at `path_snapshots` evenly spaced points of its training
-   (`seeds/path/`): on its way a seed passes through other cells, strong in some;
+   k x (centre - start) on the cell's k-th attempt, clipped to [0, 1]. All seeds train in
+   one program (`seeds/`), and each is also kept at `path_snapshots` evenly spaced points
+   of its training (`seeds/path/`): on its way a seed passes through other cells, strong
+   in some;
 4. **evolve**: the seeds and their snapshots play the placement's battles too
    (`seed_placement.csv`), and
    MAP-Elites (Iso+LineDD by default) starts from one team per cell where they play, the
@@ -193,10 +194,12 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     centroids = np.asarray(grid_centroids(grid_shape))
     targets = []
     for cell, start, aim_kind in chosen[:count]:
+        attempt = attempts.get(cell, 0) + 1
+        # A seed missed its cell by falling short (docs/findings.md, "Growth: aiming further
+        # on a cell's next attempt"), so attempt k aims k times as far.
         aim = np.array(start.descriptor)
-        aim = np.clip(aim + reach * (centroids[cell] - aim), 0.0, 1.0)
-        targets.append(Target(cell, start, (float(aim[0]), float(aim[1])),
-                              attempts.get(cell, 0) + 1, aim_kind))
+        aim = np.clip(aim + reach * attempt * (centroids[cell] - aim), 0.0, 1.0)
+        targets.append(Target(cell, start, (float(aim[0]), float(aim[1])), attempt, aim_kind))
     return targets
 
 
