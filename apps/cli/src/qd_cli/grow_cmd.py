@@ -53,7 +53,8 @@ class GrowOptions:
     strong_win_rate = Annotated[float, typer.Option(
         help="Win rate that makes a placed team strong.")]
     reach = Annotated[float, typer.Option(
-        help="How far a shaping target overshoots the target cell's centre (1: the centre).")]
+        help=("How far a shaping target overshoots the target cell's centre (1: the centre); "
+              "a cell's k-th attempt aims k times as far."))]
     max_attempts = Annotated[int, typer.Option(
         help="Rounds a cell is aimed at, at most.")]
     descriptors = Annotated[str, typer.Option(

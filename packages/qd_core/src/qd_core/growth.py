@@ -195,8 +195,8 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     targets = []
     for cell, start, aim_kind in chosen[:count]:
         attempt = attempts.get(cell, 0) + 1
-        # A seed missed its cell by falling short (docs/findings.md, "Growth: aiming further
-        # on a cell's next attempt"), so attempt k aims k times as far.
+        # Seeds fall short of their shaping targets (docs/findings.md, "Growth: aiming
+        # further"), so a cell's attempt k aims k times as far.
         aim = np.array(start.descriptor)
         aim = np.clip(aim + reach * attempt * (centroids[cell] - aim), 0.0, 1.0)
         targets.append(Target(cell, start, (float(aim[0]), float(aim[1])), attempt, aim_kind))
