@@ -28,7 +28,8 @@ its seeds, offspring mix, scoring and confirming envs) and growth from builtin:2
     uv run python bench/repertoire_quality.py --compare --budget-s 900
 
 `--grow` measures `qd grow` from the seed policies instead (its defaults, or
-`--seeds-per-round`, `--seed-steps`, `--iterations`, `--consolidate-from`), with `--budget-s` as its budget, and
+`--seeds-per-round`, `--seed-steps`, `--seed-learning-rate`, `--iterations`, `--reach`,
+`--consolidate-from`), with `--budget-s` as its budget, and
 prints the same counts for the repertoire the run would have left had it stopped after each
 round it finished (`qd_core.growth.round_repertoire`; `--reeval-every K`: every K-th round
 and the last), at the run time that round ended (re-evaluated after the run, not charged):
@@ -96,6 +97,8 @@ def main() -> None:
     ap.add_argument("--seed-learning-rate", type=float,
                     default=GrowthConfig().seeds.train.learning_rate)
     ap.add_argument("--iterations", type=int, default=GrowthConfig().evolve_iterations)
+    ap.add_argument("--reach", type=float, default=GrowthConfig().reach,
+                    help="with --grow: how far a shaping target overshoots its cell's centre")
     ap.add_argument("--reeval-every", type=int, default=1,
                     help="with --grow: re-evaluate every K-th round's repertoire (and the last)")
     ap.add_argument("--consolidate-from", type=float, default=GrowthConfig().consolidate_from)
@@ -229,7 +232,7 @@ def measure_growth(args) -> None:
     cfg = GrowthConfig(init_policies=tuple(args.seed_policy or ["builtin:2s3z"]), rounds=10**6,
                        budget_minutes=args.budget_s / 60, seed=args.seed).with_options(
         seeds_per_round=args.seeds_per_round, evolve_iterations=args.iterations,
-        consolidate_from=args.consolidate_from, seed_steps=int(args.seed_steps),
+        consolidate_from=args.consolidate_from, reach=args.reach, seed_steps=int(args.seed_steps),
         seed_learning_rate=args.seed_learning_rate)
     out = tempfile.mkdtemp(prefix="bench-grow-")
     print(f"qd grow from {list(cfg.init_policies)}: {cfg.seeds_per_round} seeds x "
