@@ -8,8 +8,8 @@ and attempt; where its start team played on the round's placement battles; the s
 target; where the trained seed played on the same battles, with its cell and win rate;
 `moved`, the share of the way from the start to the shaping target the seed went (its
 displacement projected on that line: 1 is the target, 0 the start, below 0 backwards);
-and the strong cells (win rate at least `STRONG_WIN_RATE`) of the seed and its path
-snapshots. Then, per attempt, how many targets were reached (the seed or a snapshot strong
+and the strong cells (win rate at least the run's `strong_win_rate`) of the seed and its
+path snapshots. Then, per attempt, how many targets were reached (the seed or a snapshot strong
 in the target cell) and the median `moved` (docs/findings.md, "Growth: aiming further").
 """
 
@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qd_core.config import STRONG_WIN_RATE
+from qd_core.config import GrowthConfig
+from qd_core.growth import GROW_STATE_FILE
 
 
 def read(path: Path) -> list[dict]:
@@ -36,7 +37,7 @@ def descriptor_names(targets: list[dict]) -> list[str]:
 
 def outcomes(run: Path) -> list[dict]:
     """One dict per target of every finished round of the growth run in `run`."""
-    rows = []
+    rows, threshold = [], strong_win_rate(run)
     for rdir in sorted((run / "rounds").glob("round_*")):
         if not (rdir / "seed_placement.csv").is_file():
             continue  # a round that did not reach its MAP-Elites stage
@@ -56,8 +57,7 @@ def outcomes(run: Path) -> list[dict]:
             line = goal - start
             moved = float(np.dot(where - start, line) / np.dot(line, line)) if line.any() \
                 else float("nan")
-            strong = sorted({int(s["played_cell"]) for s in path
-                             if float(s["win_rate"]) >= STRONG_WIN_RATE})
+            strong = sorted(strong_cells(path, threshold))
             rows.append(dict(round=r, seed=i, cell=cell, attempt=int(t["attempt"]),
                              start=start, goal=goal, end=where, end_cell=int(end["played_cell"]),
                              end_win_rate=float(end["win_rate"]), moved=moved, strong=strong,
@@ -65,9 +65,17 @@ def outcomes(run: Path) -> list[dict]:
     return rows
 
 
-def strong_cells(rows: list[dict]) -> set[int]:
-    """The played cells where one of the placed teams `rows` wins `STRONG_WIN_RATE` or more."""
-    return {int(p["played_cell"]) for p in rows if float(p["win_rate"]) >= STRONG_WIN_RATE}
+def strong_win_rate(run: Path) -> float:
+    """The win rate that made a placed team strong in the growth run in `run`."""
+    import json
+
+    return GrowthConfig.from_dict(
+        json.loads((run / GROW_STATE_FILE).read_text())["config"]).strong_win_rate
+
+
+def strong_cells(rows: list[dict], line: float) -> set[int]:
+    """The played cells where one of the placed teams `rows` wins `line` or more."""
+    return {int(p["played_cell"]) for p in rows if float(p["win_rate"]) >= line}
 
 
 def round_changes(run: Path) -> list[tuple[int, set[int], set[int]]]:
@@ -75,7 +83,7 @@ def round_changes(run: Path) -> list[tuple[int, set[int], set[int]]]:
     the next placement), the next placement being the next round's or the run's own."""
     rdirs = [d for d in sorted((run / "rounds").glob("round_*"))
              if (d / "seed_placement.csv").is_file()]
-    out = []
+    out, threshold = [], strong_win_rate(run)
     for i, rdir in enumerate(rdirs):
         following = rdirs[i + 1] if i + 1 < len(rdirs) else None
         nxt = (following / "placement.csv" if following is not None
@@ -83,8 +91,8 @@ def round_changes(run: Path) -> list[tuple[int, set[int], set[int]]]:
         if not nxt.is_file():
             continue
         started = read(rdir / "placement.csv") + read(rdir / "seed_placement.csv")
-        out.append((int(rdir.name.split("_")[1]), strong_cells(started),
-                    strong_cells(read(nxt))))
+        out.append((int(rdir.name.split("_")[1]), strong_cells(started, threshold),
+                    strong_cells(read(nxt), threshold)))
     return out
 
 

@@ -141,7 +141,7 @@ def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_t
     placed = [
         team(0, 42, 0.95),  # strong
         team(1, 43, 0.70),  # next to 42 and good enough: trained in its own cell
-        team(2, 77, 0.75),  # far from anything strong: trained in its own cell
+        team(2, 77, 0.75, share=0.72),  # far from anything strong: trained in its own cell
         team(3, 78, 0.40),  # too weak to start from
         team(4, 77, 0.60),  # plays in 77 too, weaker: not the start of anything
     ]
@@ -161,6 +161,8 @@ def test_a_weaker_team_is_aimed_at_its_own_cell_alternately_with_the_neighbour_t
     # The shaping target overshoots the cell's centre from where the team plays.
     centre = np.asarray(grid_centroids())[43]
     assert by_cell[43].goal[0] == pytest.approx(centre[0])  # it plays at the centre
+    # An own-cell target does not aim further on a later attempt (77's is its second).
+    assert by_cell[77].goal[0] == pytest.approx(0.72 + 1.5 * (0.75 - 0.72))
     assert 78 not in cells  # no strong neighbour, and its own team is too weak
     # With nothing strong at all, the strongest teams are trained in their own cells,
     # consolidating or not; a cell tried enough is left.

@@ -15,7 +15,8 @@ A growth run alternates, round after round, what was done by hand with `qd seeds
 3. **shape**: one seed per target is trained from its start team toward the target cell's
    centre, with qd_core.shaping's bonus on both descriptors. Winning pulls a team back
    toward how it played, so the shaping target overshoots the cell: start + `reach` x
-   k x (centre - start) on the cell's k-th attempt, clipped to [0, 1]. All seeds train in
+   k x (centre - start) on the cell's k-th attempt (k = 1 for a team trained in its own
+   cell), clipped to [0, 1]. All seeds train in
    one program (`seeds/`), and each is also kept at `path_snapshots` evenly spaced points
    of its training (`seeds/path/`): on its way a seed passes through other cells, strong
    in some;
@@ -196,9 +197,11 @@ def choose_targets(placed: Sequence[PlacedTeam], attempts: dict[int, int], count
     for cell, start, aim_kind in chosen[:count]:
         attempt = attempts.get(cell, 0) + 1
         # Seeds fall short of their shaping targets (docs/findings.md, "Growth: aiming
-        # further"), so a cell's attempt k aims k times as far.
+        # further"), so a neighbour's attempt k aims k times as far; a team trained in its
+        # own cell need not move, only win more, so its aim does not grow.
+        far = reach * (attempt if aim_kind == AIM_NEIGHBOUR else 1)
         aim = np.array(start.descriptor)
-        aim = np.clip(aim + reach * attempt * (centroids[cell] - aim), 0.0, 1.0)
+        aim = np.clip(aim + far * (centroids[cell] - aim), 0.0, 1.0)
         targets.append(Target(cell, start, (float(aim[0]), float(aim[1])), attempt, aim_kind))
     return targets
 
