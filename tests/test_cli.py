@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import pytest
 from typer.testing import CliRunner
 
@@ -33,9 +34,25 @@ def test_bad_options_fail_cleanly(args, message, tmp_path):
 
 def test_pretrain_writes_its_files_and_refuses_to_overwrite(tmp_path):
     out = tmp_path / "run"
-    args = ["pretrain", *TINY, "--total-steps", "2048", "--out", str(out)]
-    result = runner.invoke(app, args)
+    # 4096 steps: the run of tests/test_pretrain_failures.py and of the pipeline in
+    # tests/test_playstyle_cli.py, so that its programs are compiled once for the three.
+    args = ["pretrain", *TINY, "--total-steps", "4096", "--out", str(out)]
+    lowered = []
+
+    def count(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(kwargs.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        result = runner.invoke(app, args)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
     assert result.exit_code == 0, result.output
+    # The untrained team's test and the later ones take one program (or none: another
+    # module of this process compiled it), although a fresh state's arrays and a trained
+    # one's differ in type.
+    assert lowered.count("jit(test)") <= 1, lowered
     for name in ("policy.safetensors", "config.json", "learning_curve.csv", "learning_curve.png"):
         assert (out / name).stat().st_size > 0
     # The default "auto" matmul dtype is recorded as what it meant (float32 at this size).

@@ -14,8 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
+from typer.testing import CliRunner
 
 from conftest import TINY_NET
+from qd_cli.main import app
 from qd_core.config import EmitterConfig, EvolveConfig
 from qd_core.emitters import (QmixPGEmitter, episodes_to_segments, ga_variation,
                               head_bias_mutation, make_emitter)
@@ -324,7 +326,7 @@ def test_confirmation_judges_entrants_on_both_scores_and_keeps_a_stronger_elite(
     entered = int(cell_index(jnp.asarray(placed[0])))
     assert after[entered] == pytest.approx(fitness[0])
     # With no entrant (all below a filled cell's elite), every score stays the first.
-    none, _, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0),
+    none, _, _ = evolution.confirm(repertoire, jnp.full((3,), -100.0, jnp.float32),
                                    jnp.asarray(centroids[[held] * 3]), extra, offspring, key)
     np.testing.assert_array_equal(np.asarray(none), -100.0)
 
@@ -372,12 +374,11 @@ def test_a_killed_and_resumed_run_ends_like_an_uninterrupted_one(uninterrupted, 
             break
     proc.wait(timeout=60)
     assert killed_at is not None and proc.returncode == -signal.SIGKILL
-    resumed = subprocess.run(
-        [sys.executable, "-m", "qd_cli.main", "evolve", "--resume", str(out)],
-        env=env, capture_output=True, text=True, timeout=600,
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    assert "iteration 6/6" in resumed.stderr
+    # Resumed as a user resumes, by the CLI, in this process: its programs are the ones the
+    # uninterrupted run compiled, so they are not traced again.
+    resumed = CliRunner().invoke(app, ["evolve", "--resume", str(out)])
+    assert resumed.exit_code == 0, resumed.output
+    assert "iteration 6/6" in resumed.output
     want, got = (load_file(str(d / "repertoire.safetensors")) for d in (reference, out))
     assert want.keys() == got.keys()
     for name in want:
@@ -425,9 +426,6 @@ def test_another_seed_gives_another_repertoire(uninterrupted, tmp_path):
 
 
 def test_export_elite_gives_a_policy_the_loader_accepts(uninterrupted, tmp_path):
-    from typer.testing import CliRunner
-
-    from qd_cli.main import app
     from qmix_rl import load_policy
 
     run, _ = uninterrupted

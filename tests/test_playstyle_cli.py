@@ -173,9 +173,11 @@ def test_render_report_with_tags_in_the_frames(run_dir):
     assert result.exit_code == 2 and "re-evaluation table" in result.output
 
 
+# [pretrain] is the run of tests/test_cli.py and tests/test_pretrain_failures.py: one program
+# for the three, compiled once through the run's persistent cache.
 TINY_PRESET = """
 [pretrain]
-total_steps = 2048
+total_steps = 4096
 hidden_size = 32
 num_envs = 8
 test_envs = 16

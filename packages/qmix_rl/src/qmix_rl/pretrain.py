@@ -41,7 +41,7 @@ from smax_runtime.memory import release_free_memory
 from smax_runtime.runloop import (
     ChunkSchedule, RateMeter, fallback_advice, load_for_resume, run_chunks, write_run_config,
 )
-from qmix_rl.train import Pretrainer, compile_updates, make_pretrainer
+from qmix_rl.train import Pretrainer, compile_test, compile_updates, make_pretrainer
 
 POLICY_FILE = "policy.safetensors"
 CONFIG_FILE = "config.json"
@@ -169,6 +169,7 @@ class _Pretraining:
             state_path = check_resumable(out)
             _check_same_config(state_path, cfg, out)
         self.run_updates = compile_updates(self.trainer, self.template)  # before the buffer
+        self.run_test = compile_test(self.trainer, self.template.params, self.k_test)
         if resume:
             state, info = load_for_resume(
                 lambda: load_state(state_path, self.template, TRAIN_STATE_FORMAT,
@@ -191,7 +192,7 @@ class _Pretraining:
         # Every test uses its own fixed key, independent of training, so that two policies
         # tested at the same point face the same episodes.
         test_key = to_mesh(jax.random.fold_in(self.k_test, len(self.rows)), self.trainer.mesh)
-        stats = self.trainer.test(self.state.params, test_key).stats
+        stats = self.run_test(self.state.params, test_key).stats
         self.rows.append(dict(
             env_steps=int(self.state.env_steps),
             test_return=float(np.mean(stats.episode_return)),

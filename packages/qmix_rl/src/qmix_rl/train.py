@@ -317,3 +317,16 @@ def compile_updates(trainer: Pretrainer, template: TrainState) -> Callable:
 
 
 _COMPILED_UPDATES = CompiledPrograms()
+
+
+def compile_test(trainer: Pretrainer, params_template: TeamParams, key: jax.Array) -> Callable:
+    """`trainer.test` compiled ahead of time for params shaped like `params_template`. On one
+    device a state fresh from `init` carries the mesh in its arrays' types and one returned
+    by `compile_updates`' program does not, so jit would compile the test once for each of
+    them; this one program takes both."""
+    template = (params_template, key)
+    placed = template if trainer.mesh.size == 1 else replicated_shapes(template, trainer.mesh)
+    return _COMPILED_TESTS.get(trainer, template, lambda: trainer.test.lower(*placed).compile())
+
+
+_COMPILED_TESTS = CompiledPrograms()
